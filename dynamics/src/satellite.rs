@@ -90,7 +90,11 @@ mod tests {
         for _ in 0..t_steps {
             x = rk4_step(&sat, &x, &u, h, 1);
         }
-        assert!((x[1] - x0[1] - 2.0 * std::f64::consts::PI).abs() < 1e-6, "θ drift {}", x[1] - x0[1] - 2.0 * std::f64::consts::PI);
+        assert!(
+            (x[1] - x0[1] - 2.0 * std::f64::consts::PI).abs() < 1e-6,
+            "θ drift {}",
+            x[1] - x0[1] - 2.0 * std::f64::consts::PI
+        );
         assert!((x[0] - x0[0]).abs() < 1e-3, "r drift {} m", x[0] - x0[0]);
         assert!(x[2].abs() < 1e-6);
         assert_relative_eq!(x[3], x0[3], max_relative = 1e-9);

@@ -69,7 +69,9 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Sampled<M, NX, NU> {
     pub fn step<T: Scalar>(&self, xs: &SVector<T, NX>, us: &SVector<T, NU>) -> SVector<T, NX> {
         let x = self.scaling.state_to_si(xs);
         let u = self.scaling.input_to_si(us);
-        let next = self.integrator.step(&self.model, &x, &u, self.h, self.substeps);
+        let next = self
+            .integrator
+            .step(&self.model, &x, &u, self.h, self.substeps);
         self.scaling.state_from_si(&next)
     }
 }
@@ -92,7 +94,7 @@ mod tests {
             scaling: Scaling {
                 x_offset: [r_ref, 0.0, 0.0, 0.0],
                 x_scale: [1e6, 1.0, 1e6, 1.0],
-                u_scale: [1e-6, 1e-6],
+                u_scale: [1e6, 1e6],
             },
         }
     }
@@ -103,7 +105,7 @@ mod tests {
     #[test]
     fn ad_jacobian_matches_finite_differences_works() {
         let m = sampled();
-        let z0 = SVector::<f64, 6>::from([0.01, 0.4, 1e-5, 1.1e-3, 0.2, -0.1]);
+        let z0 = SVector::<f64, 6>::from([0.01, 0.4, 1e-5, 1.1e-3, 2e-7, -1e-7]);
         let (_, jac) = jacobian(
             |z: SVector<DualSVec64<6>, 6>| {
                 let x = SVector::from([z[0], z[1], z[2], z[3]]);

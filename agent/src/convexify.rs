@@ -1,0 +1,250 @@
+//! Making the local Lagrangian Hessian positive definite, as the authors' d-SQP does:
+//!
+//! 1. if `λ_min(∇²L) < −1`, take the Hessian with zero equality multipliers instead
+//!    (for quadratic objectives: the cost Hessian);
+//! 2. then, if `λ_min < 1e−8`, add `(1e−8 − λ_min)·I`.
+//!
+//! The authors decide this with a dense eigen-decomposition, which for a ~1100-variable
+//! agent costs more than its QPs. Both questions are inertia questions, so we answer them
+//! with sparse `LDLᵀ` factorizations (Sylvester's law of inertia): `λ_min ≥ σ` iff `H − σI`
+//! factors with all pivots positive. Only the exact `λ_min` needed for the shift takes a
+//! bisection on `σ`, and for a quadratic objective it is cached because the cost Hessian
+//! does not change between iterations. The outcome equals the eigenvalue rule up to the
+//! bisection tolerance ([`LAMBDA_TOL`]).
+
+use crate::sparse::Triplets;
+use clarabel::algebra::CscMatrix;
+use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
+
+/// Threshold below which the constraint curvature is dropped.
+pub const DROP_CURVATURE_BELOW: f64 = -1.0;
+/// Smallest eigenvalue the convexified Hessian is given.
+pub const MIN_EIGENVALUE: f64 = 1e-8;
+/// Absolute tolerance of the `λ_min` bisection (relative to `max(1, ‖H‖∞)`).
+pub const LAMBDA_TOL: f64 = 1e-12;
+
+/// Which Hessian an outer iteration used.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ConvexifyInfo {
+    /// True when the constraint curvature was dropped (`λ_min(∇²L) < −1`).
+    pub dropped_curvature: bool,
+    /// The diagonal shift that was added.
+    pub shift: f64,
+}
+
+/// Stateful convexifier: caches `λ_min` of the last cost-only Hessian it saw.
+#[derive(Debug, Default)]
+pub struct Convexifier {
+    cache: Option<(u64, f64)>,
+}
+
+impl Convexifier {
+    /// Apply the rule to `h_cost + h_constraints`; returns the upper triangle of the
+    /// convexified Hessian (pattern: union of both, plus the full diagonal).
+    pub fn convexify(
+        &mut self,
+        n: usize,
+        h_cost: &Triplets,
+        h_constraints: &Triplets,
+        constraints_zero: bool,
+    ) -> (Triplets, ConvexifyInfo) {
+        let mut h = Triplets::new(n, n);
+        h.extend_shifted(h_cost, 0, 0);
+        let keep_curvature = !constraints_zero
+            && is_pd_shifted(&union(h_cost, h_constraints, n), -DROP_CURVATURE_BELOW);
+        let (lam_min, dropped) = if constraints_zero || !keep_curvature {
+            let key = fingerprint(h_cost);
+            let lam = match self.cache {
+                Some((k, l)) if k == key => l,
+                _ => {
+                    let l = lambda_min(h_cost, n);
+                    self.cache = Some((key, l));
+                    l
+                }
+            };
+            (lam, !constraints_zero)
+        } else {
+            h.extend_shifted(h_constraints, 0, 0);
+            (lambda_min_if_below(&h, n, MIN_EIGENVALUE), false)
+        };
+        let shift = if lam_min < MIN_EIGENVALUE {
+            MIN_EIGENVALUE - lam_min
+        } else {
+            0.0
+        };
+        if dropped {
+            // Keep the constraint pattern (as zeros) so the QP structure never changes.
+            for k in 0..h_constraints.v.len() {
+                h.push(h_constraints.i[k], h_constraints.j[k], 0.0);
+            }
+        }
+        for k in 0..n {
+            h.push(k, k, shift);
+        }
+        (
+            h,
+            ConvexifyInfo {
+                dropped_curvature: dropped,
+                shift,
+            },
+        )
+    }
+}
+
+fn union(a: &Triplets, b: &Triplets, n: usize) -> Triplets {
+    let mut h = Triplets::new(n, n);
+    h.extend_shifted(a, 0, 0);
+    h.extend_shifted(b, 0, 0);
+    h
+}
+
+fn fingerprint(t: &Triplets) -> u64 {
+    // FNV-1a over the entries: a changed cost Hessian must not reuse a stale eigenvalue.
+    let mut hash: u64 = 0xcbf29ce484222325;
+    let mut eat = |x: u64| {
+        hash ^= x;
+        hash = hash.wrapping_mul(0x100000001b3);
+    };
+    eat(t.rows as u64);
+    for k in 0..t.v.len() {
+        eat(t.i[k] as u64);
+        eat(t.j[k] as u64);
+        eat(t.v[k].to_bits());
+    }
+    hash
+}
+
+/// Whether `H + σI` (H given by its upper triangle) is positive definite.
+pub fn is_pd_shifted(h_upper: &Triplets, sigma: f64) -> bool {
+    let n = h_upper.rows;
+    let mut t = Triplets::new(n, n);
+    t.extend_shifted(h_upper, 0, 0);
+    for k in 0..n {
+        t.push(k, k, sigma);
+    }
+    let m: CscMatrix<f64> = t.to_csc();
+    let settings = QDLDLSettingsBuilder::default()
+        .regularize_enable(false)
+        .build()
+        .expect("static QDLDL settings are valid");
+    match QDLDLFactorisation::new(&m, Some(settings)) {
+        Ok(f) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
+        Err(_) => false,
+    }
+}
+
+fn inf_norm(h_upper: &Triplets, n: usize) -> f64 {
+    let mut rows = vec![0.0f64; n];
+    for k in 0..h_upper.v.len() {
+        rows[h_upper.i[k]] += h_upper.v[k].abs();
+        if h_upper.i[k] != h_upper.j[k] {
+            rows[h_upper.j[k]] += h_upper.v[k].abs();
+        }
+    }
+    rows.into_iter().fold(0.0, f64::max)
+}
+
+/// Smallest eigenvalue by inertia bisection on the Gershgorin interval.
+pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
+    let r = inf_norm(h_upper, n);
+    let tol = LAMBDA_TOL * r.max(1.0);
+    // λ_min ∈ [−r, r]; invariant: λ_min ≥ lo, λ_min < hi.
+    let (mut lo, mut hi) = (-r - tol, r + tol);
+    while hi - lo > tol {
+        let mid = 0.5 * (lo + hi);
+        if is_pd_shifted(h_upper, -mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// `λ_min` if it is below `threshold`, else `threshold` (one factorization when it is not).
+fn lambda_min_if_below(h_upper: &Triplets, n: usize, threshold: f64) -> f64 {
+    if is_pd_shifted(h_upper, -threshold) {
+        threshold
+    } else {
+        lambda_min(h_upper, n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, SymmetricEigen};
+
+    fn dense(t: &Triplets) -> DMatrix<f64> {
+        let mut m = DMatrix::zeros(t.rows, t.cols);
+        for k in 0..t.v.len() {
+            m[(t.i[k], t.j[k])] += t.v[k];
+            if t.i[k] != t.j[k] {
+                m[(t.j[k], t.i[k])] += t.v[k];
+            }
+        }
+        m
+    }
+
+    fn random_sym(n: usize, seed: u64, diag: f64) -> Triplets {
+        let mut s = seed;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let mut t = Triplets::new(n, n);
+        for i in 0..n {
+            t.push(i, i, diag + rnd());
+            for j in i + 1..(i + 4).min(n) {
+                t.push(i, j, rnd());
+            }
+        }
+        t
+    }
+
+    /// The inertia bisection agrees with a dense eigen-decomposition.
+    #[test]
+    fn lambda_min_matches_dense_eigen_works() {
+        for (seed, diag) in [(1, 0.0), (2, 3.0), (3, -2.0)] {
+            let t = random_sym(30, seed, diag);
+            let eig = SymmetricEigen::new(dense(&t)).eigenvalues.min();
+            let l = lambda_min(&t, 30);
+            assert!((l - eig).abs() < 1e-9, "bisection {l} vs eigen {eig}");
+        }
+    }
+
+    /// The rule's outcome equals the dense-eigenvalue rule.
+    #[test]
+    fn convexify_matches_eigenvalue_rule_works() {
+        let n = 20;
+        let cost = {
+            let mut t = Triplets::new(n, n);
+            for i in 0..n - 1 {
+                t.push(i, i, 1.0 + i as f64 * 0.1);
+            }
+            t // last row empty: λ_min = 0 exactly
+        };
+        for (seed, diag, expect_drop) in [(5, -4.0, true), (6, 2.0, false), (7, 0.3, false)] {
+            let cons = random_sym(n, seed, diag);
+            let lag = dense(&cost) + dense(&cons);
+            let lag_min = SymmetricEigen::new(lag.clone()).eigenvalues.min();
+            let (base, drop) = if lag_min < -1.0 {
+                (dense(&cost), true)
+            } else {
+                (lag, false)
+            };
+            assert_eq!(drop, expect_drop, "test case setup");
+            let bmin = SymmetricEigen::new(base.clone()).eigenvalues.min();
+            let expected = if bmin < 1e-8 {
+                base + DMatrix::identity(n, n) * (1e-8 - bmin)
+            } else {
+                base
+            };
+            let (h, info) = Convexifier::default().convexify(n, &cost, &cons, false);
+            assert_eq!(info.dropped_curvature, drop);
+            assert!((dense(&h) - expected).abs().max() < 1e-9);
+        }
+    }
+}

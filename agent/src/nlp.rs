@@ -1,0 +1,319 @@
+//! A local nonlinear program with the structure MPC gives it, and its linearization.
+//!
+//! Variables are one flat vector `z` (internal units). Equality constraints come in two
+//! kinds: sampled-dynamics blocks `z[x_out] − F(x_in, z[u]) − offset = 0` (`x_in` is a
+//! variable block or a fixed measurement) and sparse linear rows. Inequalities are bounds
+//! on `z`. The objective is a sum of [`ObjectiveTerm`]s, each tagged with the cost part it
+//! belongs to so runs can report tracking, cooperation and change costs separately.
+
+use crate::sparse::Triplets;
+use dyncoop_dynamics::{Dynamics, Sampled};
+use nalgebra::SVector;
+use num_dual::{Dual64, HyperDual64};
+
+/// Which part of the paper's objective a term belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum CostPart {
+    /// `J_tr`: stage (and terminal) cost of tracking the artificial reference.
+    Tracking,
+    /// `W_i`: the cooperation objective.
+    Cooperation,
+    /// `V_Δ`: penalty on changing the cooperation output.
+    Change,
+}
+
+/// A smooth objective term over the flat variable vector.
+pub trait ObjectiveTerm: Send + Sync {
+    /// The cost part this term is reported under.
+    fn part(&self) -> CostPart;
+    /// Value at `z`.
+    fn value(&self, z: &[f64]) -> f64;
+    /// `g += ∇ value(z)`.
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]);
+    /// `H += ∇² value(z)`, upper triangle. The pattern must not depend on `z`.
+    fn add_hessian(&self, z: &[f64], h: &mut Triplets);
+}
+
+/// `½ zᵀPz + qᵀz + c` with sparse `P` (upper triangle) and sparse `q`.
+#[derive(Debug, Clone)]
+pub struct Quadratic {
+    part: CostPart,
+    p_upper: Triplets,
+    q: Vec<(usize, f64)>,
+    c: f64,
+}
+
+impl Quadratic {
+    /// An empty (zero) quadratic over `n` variables.
+    pub fn new(part: CostPart, n: usize) -> Self {
+        Self {
+            part,
+            p_upper: Triplets::new(n, n),
+            q: Vec::new(),
+            c: 0.0,
+        }
+    }
+
+    /// Add `w · (Σ_k a_k z_{i_k} − b)²`.
+    pub fn add_squared_residual(&mut self, coeffs: &[(usize, f64)], b: f64, w: f64) {
+        for (ka, &(ia, va)) in coeffs.iter().enumerate() {
+            for (kb, &(ib, vb)) in coeffs.iter().enumerate().skip(ka) {
+                // P = 2w·aaᵀ stored as its upper triangle: each unordered pair once, except
+                // that a repeated index (ka ≠ kb, ia = ib) lands twice on one diagonal entry.
+                let f = if ka != kb && ia == ib { 2.0 } else { 1.0 };
+                self.p_upper.push_sym_upper(ia, ib, f * 2.0 * w * va * vb);
+            }
+            self.q.push((ia, -2.0 * w * b * va));
+        }
+        self.c += w * b * b;
+    }
+}
+
+impl ObjectiveTerm for Quadratic {
+    fn part(&self) -> CostPart {
+        self.part
+    }
+    fn value(&self, z: &[f64]) -> f64 {
+        let mut v = self.c;
+        let t = &self.p_upper;
+        for k in 0..t.v.len() {
+            let (i, j) = (t.i[k], t.j[k]);
+            let f = if i == j { 0.5 } else { 1.0 };
+            v += f * t.v[k] * z[i] * z[j];
+        }
+        v + self.q.iter().map(|&(i, a)| a * z[i]).sum::<f64>()
+    }
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
+        self.p_upper.sym_upper_mul_add(z, g);
+        for &(i, a) in &self.q {
+            g[i] += a;
+        }
+    }
+    fn add_hessian(&self, _z: &[f64], h: &mut Triplets) {
+        h.extend_shifted(&self.p_upper, 0, 0);
+    }
+}
+
+/// Where the state entering a dynamics block comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum StateSource<const NX: usize> {
+    /// A measured, fixed state (internal units).
+    Fixed(SVector<f64, NX>),
+    /// The variable block starting at this index.
+    Var(usize),
+}
+
+/// `z[x_out..x_out+NX] − F(x_in, z[u..u+NU]) − offset = 0`.
+#[derive(Debug, Clone, Copy)]
+pub struct DynBlock<const NX: usize> {
+    /// State entering the step.
+    pub x_in: StateSource<NX>,
+    /// First index of the input block.
+    pub u: usize,
+    /// First index of the successor state block.
+    pub x_out: usize,
+    /// Constant offset (e.g. the 2π of a completed orbit in a periodicity constraint).
+    pub offset: [f64; NX],
+}
+
+/// `Σ_k a_k z_{i_k} − rhs = 0`.
+#[derive(Debug, Clone)]
+pub struct LinRow {
+    /// Sparse coefficients.
+    pub coeffs: Vec<(usize, f64)>,
+    /// Right-hand side.
+    pub rhs: f64,
+}
+
+/// One agent's local NLP.
+pub struct Nlp<M, const NX: usize, const NU: usize> {
+    /// Number of variables.
+    pub n: usize,
+    /// The sampled model in internal units.
+    pub model: Sampled<M, NX, NU>,
+    /// Nonlinear dynamics constraints (rows `NX·b .. NX·(b+1)`).
+    pub dyn_blocks: Vec<DynBlock<NX>>,
+    /// Linear equality rows (after the dynamics rows).
+    pub lin_rows: Vec<LinRow>,
+    /// Variable lower bounds.
+    pub lb: Vec<f64>,
+    /// Variable upper bounds.
+    pub ub: Vec<f64>,
+    /// Objective terms.
+    pub terms: Vec<Box<dyn ObjectiveTerm>>,
+}
+
+/// Everything one outer (SQP) iteration needs at the current iterate.
+#[derive(Debug, Clone)]
+pub struct Linearization {
+    /// Equality residuals `c(z)`.
+    pub c: Vec<f64>,
+    /// Jacobian `∂c/∂z`.
+    pub jac: Triplets,
+    /// Objective gradient.
+    pub grad: Vec<f64>,
+    /// Objective Hessian (upper triangle); constant for quadratic objectives.
+    pub h_cost: Triplets,
+    /// `Σ_r λ_r ∇² c_r(z)` (upper triangle): curvature of the constraints.
+    pub h_constraints: Triplets,
+    /// Whether all multipliers were zero (then `h_constraints` is zero).
+    pub multipliers_zero: bool,
+}
+
+impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
+    /// Number of equality rows.
+    pub fn m_eq(&self) -> usize {
+        NX * self.dyn_blocks.len() + self.lin_rows.len()
+    }
+
+    fn block_input(&self, b: &DynBlock<NX>, z: &[f64]) -> (SVector<f64, NX>, SVector<f64, NU>) {
+        let x = match b.x_in {
+            StateSource::Fixed(x) => x,
+            StateSource::Var(i) => SVector::from_fn(|k, _| z[i + k]),
+        };
+        (x, SVector::from_fn(|k, _| z[b.u + k]))
+    }
+
+    /// Objective value by cost part: (tracking, cooperation, change).
+    pub fn cost_parts(&self, z: &[f64]) -> [f64; 3] {
+        let mut out = [0.0; 3];
+        for t in &self.terms {
+            let k = match t.part() {
+                CostPart::Tracking => 0,
+                CostPart::Cooperation => 1,
+                CostPart::Change => 2,
+            };
+            out[k] += t.value(z);
+        }
+        out
+    }
+
+    /// Equality residuals at `z`.
+    pub fn residuals(&self, z: &[f64]) -> Vec<f64> {
+        let mut c = Vec::with_capacity(self.m_eq());
+        for b in &self.dyn_blocks {
+            let (x, u) = self.block_input(b, z);
+            let next = self.model.step(&x, &u);
+            for k in 0..NX {
+                c.push(z[b.x_out + k] - next[k] - b.offset[k]);
+            }
+        }
+        for r in &self.lin_rows {
+            c.push(r.coeffs.iter().map(|&(i, a)| a * z[i]).sum::<f64>() - r.rhs);
+        }
+        c
+    }
+
+    /// Largest absolute equality residual and bound violation at `z`.
+    pub fn infeasibility(&self, z: &[f64]) -> (f64, f64) {
+        let eq = self.residuals(z).iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let mut bound = 0.0f64;
+        for k in 0..self.n {
+            bound = bound.max(self.lb[k] - z[k]).max(z[k] - self.ub[k]);
+        }
+        (eq, bound)
+    }
+
+    /// Linearize at `z` with equality multipliers `lambda` (convention: Lagrangian
+    /// `f + λᵀc`, which is Clarabel's sign for equality duals).
+    pub fn linearize(&self, z: &[f64], lambda: &[f64]) -> Linearization {
+        let n = self.n;
+        let m = self.m_eq();
+        let mut c = Vec::with_capacity(m);
+        let mut jac = Triplets::new(m, n);
+        let mut h_constraints = Triplets::new(n, n);
+        let multipliers_zero = lambda.iter().all(|&l| l == 0.0);
+        let nz = NX + NU;
+        for (bi, b) in self.dyn_blocks.iter().enumerate() {
+            let (x, u) = self.block_input(b, z);
+            let row0 = NX * bi;
+            let next = self.model.step(&x, &u);
+            for k in 0..NX {
+                c.push(z[b.x_out + k] - next[k] - b.offset[k]);
+                jac.push(row0 + k, b.x_out + k, 1.0);
+            }
+            // Columns of the block's free arguments: the state (if a variable), then u.
+            let cols: Vec<(usize, usize)> = (0..nz)
+                .filter_map(|a| match (a < NX, b.x_in) {
+                    (true, StateSource::Var(i)) => Some((a, i + a)),
+                    (true, StateSource::Fixed(_)) => None,
+                    (false, _) => Some((a, b.u + a - NX)),
+                })
+                .collect();
+            // Forward-mode AD, one direction per argument: exact Jacobian of F.
+            for &(a, col) in &cols {
+                let (xd, ud) = seeded_dual(&x, &u, a);
+                let d = self.model.step(&xd, &ud);
+                for k in 0..NX {
+                    jac.push(row0 + k, col, -d[k].eps);
+                }
+            }
+            // Second directional derivatives of φ = −λ_bᵀF (the block's residual curvature).
+            let lam = &lambda[row0..row0 + NX];
+            for (ia, &(a, ca)) in cols.iter().enumerate() {
+                for &(bb, cb) in &cols[ia..] {
+                    let (xh, uh) = seeded_hyper(&x, &u, a, bb);
+                    let d = self.model.step(&xh, &uh);
+                    let val: f64 = if multipliers_zero {
+                        0.0
+                    } else {
+                        -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>()
+                    };
+                    // Pattern is kept even when zero so the QP structure stays fixed.
+                    h_constraints.push_sym_upper(ca, cb, val);
+                }
+            }
+        }
+        let row0 = NX * self.dyn_blocks.len();
+        for (r, row) in self.lin_rows.iter().enumerate() {
+            c.push(row.coeffs.iter().map(|&(i, a)| a * z[i]).sum::<f64>() - row.rhs);
+            for &(i, a) in &row.coeffs {
+                jac.push(row0 + r, i, a);
+            }
+        }
+        let mut grad = vec![0.0; n];
+        let mut h_cost = Triplets::new(n, n);
+        for t in &self.terms {
+            t.add_gradient(z, &mut grad);
+            t.add_hessian(z, &mut h_cost);
+        }
+        Linearization {
+            c,
+            jac,
+            grad,
+            h_cost,
+            h_constraints,
+            multipliers_zero,
+        }
+    }
+}
+
+fn seeded_dual<const NX: usize, const NU: usize>(
+    x: &SVector<f64, NX>,
+    u: &SVector<f64, NU>,
+    a: usize,
+) -> (SVector<Dual64, NX>, SVector<Dual64, NU>) {
+    let xd = SVector::from_fn(|k, _| Dual64::new(x[k], if k == a { 1.0 } else { 0.0 }));
+    let ud = SVector::from_fn(|k, _| Dual64::new(u[k], if k + NX == a { 1.0 } else { 0.0 }));
+    (xd, ud)
+}
+
+fn seeded_hyper<const NX: usize, const NU: usize>(
+    x: &SVector<f64, NX>,
+    u: &SVector<f64, NU>,
+    a: usize,
+    b: usize,
+) -> (SVector<HyperDual64, NX>, SVector<HyperDual64, NU>) {
+    let seed = |idx: usize, v: f64| {
+        HyperDual64::new(
+            v,
+            if idx == a { 1.0 } else { 0.0 },
+            if idx == b { 1.0 } else { 0.0 },
+            0.0,
+        )
+    };
+    (
+        SVector::from_fn(|k, _| seed(k, x[k])),
+        SVector::from_fn(|k, _| seed(k + NX, u[k])),
+    )
+}

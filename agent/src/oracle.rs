@@ -1,0 +1,121 @@
+//! The centralized oracle: the same problem of all agents stacked and solved by SQP with one
+//! QP per outer iteration. Copies of a neighbour's variables are identified with the owner's,
+//! so the stacked QP is exactly the one ADMM solves in a distributed way; with enough inner
+//! iterations the two must agree. Each agent's Hessian is convexified by its own rule, as
+//! in the distributed scheme.
+
+use crate::convexify::Convexifier;
+use crate::nlp::Nlp;
+use crate::problem::Layout;
+use crate::qp::{ClarabelQp, QpBackend, QpData, QpStatus};
+use crate::sparse::Triplets;
+use dyncoop_dynamics::Dynamics;
+use dyncoop_protocol::AgentId;
+use std::collections::BTreeMap;
+
+/// One agent's share of the stacked problem.
+pub struct OracleAgent<'a, M, const NX: usize, const NU: usize> {
+    /// Agent id.
+    pub id: AgentId,
+    /// Its NLP at this step.
+    pub nlp: &'a Nlp<M, NX, NU>,
+    /// Its layout.
+    pub layout: &'a Layout,
+    /// Its current iterate (copies equal to the owners' values).
+    pub w: Vec<f64>,
+    /// Its equality multipliers.
+    pub lambda: Vec<f64>,
+    /// Its convexifier.
+    pub convexifier: Convexifier,
+}
+
+/// Run `iterations` SQP iterations of the stacked problem; updates every agent's `w` and
+/// `lambda`. Returns the QP status of each iteration.
+pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
+    agents: &mut [OracleAgent<'_, M, NX, NU>],
+    iterations: usize,
+) -> Vec<QpStatus> {
+    // Global index of every local index: own variables get their own range, copies map to
+    // the owner's output block.
+    let mut offset = BTreeMap::new();
+    let mut n = 0;
+    for a in agents.iter() {
+        offset.insert(a.id, n);
+        n += a.layout.yt() + a.layout.y_len();
+    }
+    let maps: Vec<Vec<usize>> = agents
+        .iter()
+        .map(|a| {
+            let own = a.layout.yt() + a.layout.y_len();
+            let mut m: Vec<usize> = (0..own).map(|i| offset[&a.id] + i).collect();
+            for &(j, _) in &a.layout.copies {
+                let owner = agents
+                    .iter()
+                    .find(|b| b.id == j)
+                    .expect("copy of an agent in the stack");
+                let start = offset[&j] + owner.layout.yt();
+                m.extend((0..a.layout.y_len()).map(|k| start + k));
+            }
+            m
+        })
+        .collect();
+    let mut statuses = Vec::with_capacity(iterations);
+    for _ in 0..iterations {
+        let mut p = Triplets::new(n, n);
+        let mut q = vec![0.0; n];
+        let mut a_eq = Triplets::new(0, n);
+        let mut b_eq = Vec::new();
+        let mut lb = vec![f64::NEG_INFINITY; n];
+        let mut ub = vec![f64::INFINITY; n];
+        let mut row_start = Vec::with_capacity(agents.len());
+        for (ai, a) in agents.iter_mut().enumerate() {
+            let map = &maps[ai];
+            let lin = a.nlp.linearize(&a.w, &a.lambda);
+            let (h, _) = a.convexifier.convexify(
+                a.nlp.n,
+                &lin.h_cost,
+                &lin.h_constraints,
+                lin.multipliers_zero,
+            );
+            for k in 0..h.v.len() {
+                p.push_sym_upper(map[h.i[k]], map[h.j[k]], h.v[k]);
+            }
+            for (i, g) in lin.grad.iter().enumerate() {
+                q[map[i]] += g;
+            }
+            let r0 = b_eq.len();
+            row_start.push(r0);
+            for k in 0..lin.jac.v.len() {
+                a_eq.push_unchecked(r0 + lin.jac.i[k], map[lin.jac.j[k]], lin.jac.v[k]);
+            }
+            b_eq.extend(lin.c.iter().map(|c| -c));
+            let own = a.layout.yt() + a.layout.y_len();
+            for i in 0..own {
+                lb[map[i]] = a.nlp.lb[i] - a.w[i];
+                ub[map[i]] = a.nlp.ub[i] - a.w[i];
+            }
+        }
+        a_eq.rows = b_eq.len();
+        let mut qp = ClarabelQp::default();
+        let data = QpData {
+            p_upper: p,
+            q,
+            a_eq,
+            b_eq,
+            lb,
+            ub,
+        };
+        qp.setup(&data).expect("stacked QP data is consistent");
+        let sol = qp.solve();
+        statuses.push(sol.status);
+        for (ai, a) in agents.iter_mut().enumerate() {
+            for (i, &g) in maps[ai].iter().enumerate() {
+                a.w[i] += sol.x[g];
+            }
+            let r0 = row_start[ai];
+            let m = a.lambda.len();
+            a.lambda.copy_from_slice(&sol.y_eq[r0..r0 + m]);
+        }
+    }
+    statuses
+}

@@ -1,0 +1,445 @@
+//! Assembly of agent i's local problem at time t (DESIGN.md, "The local problem").
+//!
+//! Variable layout (the authors' order): `u(0..N−1) | x(1..N) | u_T(0..T−1) | x_T(0..T−1) |
+//! y_T(0..T−1) | ŷ_j(0..T−1) for each neighbour j in ascending id`. `x(0)` is the
+//! measurement, not a variable. The output is a selection of state components, so
+//! `y_T(τ) = x_T(τ)[outputs]` is a linear equality.
+//!
+//! Quantities that grow by a fixed amount per period (the satellites' angle θ, by 2π) carry
+//! that amount, `period_offset`, in periodicity, terminal equality, stage cost and shifts.
+
+use crate::nlp::{CostPart, DynBlock, LinRow, Nlp, ObjectiveTerm, Quadratic, StateSource};
+use crate::sparse::Triplets;
+use dyncoop_dynamics::{Dynamics, Sampled};
+use dyncoop_protocol::AgentId;
+use nalgebra::SVector;
+
+/// Everything that defines the local problems of a scenario, in internal units.
+#[derive(Debug, Clone)]
+pub struct MpcSpec<const NX: usize, const NU: usize> {
+    /// Horizon `N`.
+    pub horizon: usize,
+    /// Period `T`.
+    pub period: usize,
+    /// Diagonal stage weights on `x − x_T`.
+    pub q: [f64; NX],
+    /// Diagonal stage weights on `u − u_T`.
+    pub r: [f64; NU],
+    /// Change-penalty weight `δ`.
+    pub change_weight: f64,
+    /// Bounds on predicted states `x(1..N)`.
+    pub x_lb: [f64; NX],
+    /// Upper bounds on predicted states.
+    pub x_ub: [f64; NX],
+    /// Bounds on predicted inputs.
+    pub u_lb: [f64; NU],
+    /// Upper bounds on predicted inputs.
+    pub u_ub: [f64; NU],
+    /// Bounds on the reference states `x_T` (the task's admissible references).
+    pub xt_lb: [f64; NX],
+    /// Upper bounds on the reference states.
+    pub xt_ub: [f64; NX],
+    /// Bounds on the reference inputs `u_T`.
+    pub ut_lb: [f64; NU],
+    /// Upper bounds on the reference inputs.
+    pub ut_ub: [f64; NU],
+    /// What a periodic trajectory gains per period (satellites: 2π in θ).
+    pub period_offset: [f64; NX],
+    /// State components that form the cooperation output.
+    pub outputs: Vec<usize>,
+}
+
+impl<const NX: usize, const NU: usize> MpcSpec<NX, NU> {
+    /// Output dimension `p`.
+    pub fn p(&self) -> usize {
+        self.outputs.len()
+    }
+
+    /// Offset of `x_T(k mod T)` to compare with `x(k)`: `⌊k/T⌋ · period_offset`.
+    pub fn wrap(&self, k: usize) -> [f64; NX] {
+        let w = (k / self.period) as f64;
+        self.period_offset.map(|o| o * w)
+    }
+}
+
+/// Index map of one agent's variable vector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    /// Horizon `N`.
+    pub horizon: usize,
+    /// Period `T`.
+    pub period: usize,
+    /// States per step.
+    pub nx: usize,
+    /// Inputs per step.
+    pub nu: usize,
+    /// Outputs per step.
+    pub p: usize,
+    /// Neighbours whose outputs are copied, ascending, with the first index of the copy.
+    pub copies: Vec<(AgentId, usize)>,
+    /// Total number of variables.
+    pub n: usize,
+}
+
+impl Layout {
+    /// The layout for the given sizes and neighbour set.
+    pub fn new(
+        horizon: usize,
+        period: usize,
+        nx: usize,
+        nu: usize,
+        p: usize,
+        neighbours: &[AgentId],
+    ) -> Self {
+        let mut nb = neighbours.to_vec();
+        nb.sort_unstable();
+        nb.dedup();
+        let own_end = horizon * (nu + nx) + period * (nu + nx + p);
+        let copies = nb
+            .iter()
+            .enumerate()
+            .map(|(k, &j)| (j, own_end + k * period * p))
+            .collect();
+        Self {
+            horizon,
+            period,
+            nx,
+            nu,
+            p,
+            n: own_end + nb.len() * period * p,
+            copies,
+        }
+    }
+    /// First index of `u(k)`, `k ∈ 0..N`.
+    pub fn u(&self, k: usize) -> usize {
+        k * self.nu
+    }
+    /// First index of `x(k)`, `k ∈ 1..=N`.
+    pub fn x(&self, k: usize) -> usize {
+        debug_assert!(k >= 1 && k <= self.horizon);
+        self.horizon * self.nu + (k - 1) * self.nx
+    }
+    /// First index of `u_T(τ)`.
+    pub fn ut(&self, tau: usize) -> usize {
+        self.horizon * (self.nu + self.nx) + tau * self.nu
+    }
+    /// First index of `x_T(τ)`.
+    pub fn xt(&self, tau: usize) -> usize {
+        self.horizon * (self.nu + self.nx) + self.period * self.nu + tau * self.nx
+    }
+    /// First index of the own output block `y_T(0..T)` (length `T·p`).
+    pub fn yt(&self) -> usize {
+        self.horizon * (self.nu + self.nx) + self.period * (self.nu + self.nx)
+    }
+    /// First index of the copy of neighbour `j`'s outputs.
+    pub fn copy(&self, j: AgentId) -> Option<usize> {
+        self.copies.iter().find(|(a, _)| *a == j).map(|(_, s)| *s)
+    }
+    /// Length of one output trajectory, `T·p`.
+    pub fn y_len(&self) -> usize {
+        self.period * self.p
+    }
+    /// Neighbour ids (ascending).
+    pub fn neighbours(&self) -> Vec<AgentId> {
+        self.copies.iter().map(|(a, _)| *a).collect()
+    }
+}
+
+/// A cooperation objective `W_i(y_T,i, y_T,N_i)` over the own outputs and the copies.
+pub trait CooperationObjective: Send + Sync {
+    /// The objective as a term over agent `me`'s variables laid out by `layout`.
+    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm>;
+}
+
+/// The constellation objective: `W_i = w·|N_i| Σ_{j∈N_i} Σ_τ Δθ_ij(τ)²` with
+/// `Δθ_ij = ŷ_j − y_i − spacing` for `i < j` and `y_i − ŷ_j − spacing` for `i > j`.
+#[derive(Debug, Clone, Copy)]
+pub struct Constellation {
+    /// Desired spacing, rad.
+    pub spacing: f64,
+    /// The weight `w` (the paper's ½).
+    pub weight: f64,
+}
+
+struct ConstellationTerm {
+    quad: Quadratic,
+}
+
+impl CooperationObjective for Constellation {
+    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
+        let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
+        let w = self.weight * layout.copies.len() as f64;
+        for &(j, start) in &layout.copies {
+            for k in 0..layout.y_len() {
+                let (yi, yj) = (layout.yt() + k, start + k);
+                let coeffs = if me < j {
+                    [(yj, 1.0), (yi, -1.0)]
+                } else {
+                    [(yi, 1.0), (yj, -1.0)]
+                };
+                quad.add_squared_residual(&coeffs, self.spacing, w);
+            }
+        }
+        Box::new(ConstellationTerm { quad })
+    }
+}
+
+impl ObjectiveTerm for ConstellationTerm {
+    fn part(&self) -> CostPart {
+        CostPart::Cooperation
+    }
+    fn value(&self, z: &[f64]) -> f64 {
+        self.quad.value(z)
+    }
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
+        self.quad.add_gradient(z, g)
+    }
+    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
+        self.quad.add_hessian(z, h)
+    }
+}
+
+/// Build agent `me`'s NLP at a time step.
+///
+/// `x0` is the measured state (internal units). `y_pr` is the previous cooperation output
+/// shifted by one step; `None` omits the change penalty (t = 0 and the first step after a
+/// topology change, as the paper prescribes).
+pub fn build_nlp<M, const NX: usize, const NU: usize>(
+    model: Sampled<M, NX, NU>,
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    me: AgentId,
+    x0: &SVector<f64, NX>,
+    y_pr: Option<&[f64]>,
+    coop: &dyn CooperationObjective,
+) -> Nlp<M, NX, NU>
+where
+    M: Dynamics<NX, NU>,
+{
+    let (n, nn, tt) = (layout.n, spec.horizon, spec.period);
+    let mut lb = vec![f64::NEG_INFINITY; n];
+    let mut ub = vec![f64::INFINITY; n];
+    for k in 0..nn {
+        for a in 0..NU {
+            lb[layout.u(k) + a] = spec.u_lb[a];
+            ub[layout.u(k) + a] = spec.u_ub[a];
+        }
+        for a in 0..NX {
+            lb[layout.x(k + 1) + a] = spec.x_lb[a];
+            ub[layout.x(k + 1) + a] = spec.x_ub[a];
+        }
+    }
+    for tau in 0..tt {
+        for a in 0..NU {
+            lb[layout.ut(tau) + a] = spec.ut_lb[a];
+            ub[layout.ut(tau) + a] = spec.ut_ub[a];
+        }
+        for a in 0..NX {
+            lb[layout.xt(tau) + a] = spec.xt_lb[a];
+            ub[layout.xt(tau) + a] = spec.xt_ub[a];
+        }
+    }
+
+    let mut dyn_blocks = Vec::with_capacity(nn + tt);
+    for k in 0..nn {
+        let x_in = if k == 0 {
+            StateSource::Fixed(*x0)
+        } else {
+            StateSource::Var(layout.x(k))
+        };
+        dyn_blocks.push(DynBlock {
+            x_in,
+            u: layout.u(k),
+            x_out: layout.x(k + 1),
+            offset: [0.0; NX],
+        });
+    }
+    for tau in 0..tt {
+        // x_T(τ+1) = F(x_T(τ), u_T(τ)); closing the period, x_T(0) = F(x_T(T−1), u_T(T−1)) − offset.
+        let (x_out, offset) = if tau + 1 < tt {
+            (layout.xt(tau + 1), [0.0; NX])
+        } else {
+            (layout.xt(0), spec.period_offset.map(|o| -o))
+        };
+        dyn_blocks.push(DynBlock {
+            x_in: StateSource::Var(layout.xt(tau)),
+            u: layout.ut(tau),
+            x_out,
+            offset,
+        });
+    }
+
+    let mut lin_rows = Vec::new();
+    // Output map y_T(τ) = x_T(τ)[outputs].
+    for tau in 0..tt {
+        for (c, &o) in spec.outputs.iter().enumerate() {
+            lin_rows.push(LinRow {
+                coeffs: vec![
+                    (layout.xt(tau) + o, 1.0),
+                    (layout.yt() + tau * spec.p() + c, -1.0),
+                ],
+                rhs: 0.0,
+            });
+        }
+    }
+    // Terminal equality x(N) = x_T(N mod T) + ⌊N/T⌋·offset.
+    let wrap_n = spec.wrap(nn);
+    for a in 0..NX {
+        lin_rows.push(LinRow {
+            coeffs: vec![(layout.x(nn) + a, 1.0), (layout.xt(nn % tt) + a, -1.0)],
+            rhs: wrap_n[a],
+        });
+    }
+
+    // Tracking: Σ_k ‖x(k) − x_T(k mod T) − wrap(k)‖²_Q + ‖u(k) − u_T(k mod T)‖²_R.
+    let mut tracking = Quadratic::new(CostPart::Tracking, n);
+    for k in 0..nn {
+        let tau = k % tt;
+        let wrap = spec.wrap(k);
+        for a in 0..NX {
+            if spec.q[a] == 0.0 {
+                continue;
+            }
+            if k == 0 {
+                // x(0) is fixed: the residual is x0 − x_T(0).
+                tracking.add_squared_residual(&[(layout.xt(0) + a, -1.0)], -x0[a], spec.q[a]);
+            } else {
+                tracking.add_squared_residual(
+                    &[(layout.x(k) + a, 1.0), (layout.xt(tau) + a, -1.0)],
+                    wrap[a],
+                    spec.q[a],
+                );
+            }
+        }
+        for a in 0..NU {
+            if spec.r[a] != 0.0 {
+                tracking.add_squared_residual(
+                    &[(layout.u(k) + a, 1.0), (layout.ut(tau) + a, -1.0)],
+                    0.0,
+                    spec.r[a],
+                );
+            }
+        }
+    }
+    let mut terms: Vec<Box<dyn ObjectiveTerm>> = vec![Box::new(tracking)];
+    terms.push(coop.term(me, layout));
+    if let Some(y_pr) = y_pr {
+        assert_eq!(y_pr.len(), layout.y_len(), "y_pr has the wrong length");
+        let mut change = Quadratic::new(CostPart::Change, n);
+        for (k, &target) in y_pr.iter().enumerate() {
+            change.add_squared_residual(&[(layout.yt() + k, 1.0)], target, spec.change_weight);
+        }
+        terms.push(Box::new(change));
+    }
+    Nlp {
+        n,
+        model,
+        dyn_blocks,
+        lin_rows,
+        lb,
+        ub,
+        terms,
+    }
+}
+
+/// The standard warm start at t = 0: zero input, coasting from the measurement; the
+/// reference is the first period of that coasting trajectory (the authors' choice).
+/// Copies are left at zero; the neighbours' plans overwrite them.
+pub fn warm_start_initial<M, const NX: usize, const NU: usize>(
+    model: &Sampled<M, NX, NU>,
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    x0: &SVector<f64, NX>,
+) -> Vec<f64>
+where
+    M: Dynamics<NX, NU>,
+{
+    let mut w = vec![0.0; layout.n];
+    let u0 = SVector::<f64, NU>::zeros();
+    let mut x = *x0;
+    for k in 0..spec.horizon.max(spec.period) {
+        if k < spec.period {
+            put(&mut w, layout.xt(k), x.as_slice());
+            for (c, &o) in spec.outputs.iter().enumerate() {
+                w[layout.yt() + k * spec.p() + c] = x[o];
+            }
+        }
+        x = model.step(&x, &u0);
+        if k + 1 <= spec.horizon {
+            put(&mut w, layout.x(k + 1), x.as_slice());
+        }
+    }
+    w
+}
+
+/// The shifted candidate for t > 0 from the previous local solution `prev`: inputs and
+/// states shifted by one step with the reference appended, and the periodic reference
+/// shifted cyclically (the block that wraps around gains `period_offset`).
+pub fn warm_start_shifted<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    prev: &[f64],
+) -> Vec<f64> {
+    let (nn, tt) = (spec.horizon, spec.period);
+    let mut w = prev.to_vec();
+    for k in 0..nn {
+        let src = if k + 1 < nn {
+            layout.u(k + 1)
+        } else {
+            layout.ut(nn % tt)
+        };
+        w[layout.u(k)..layout.u(k) + NU].copy_from_slice(&prev[src..src + NU]);
+    }
+    for tau in 0..tt {
+        let src = (tau + 1) % tt;
+        let gain = if tau + 1 == tt { 1.0 } else { 0.0 };
+        for a in 0..NU {
+            w[layout.ut(tau) + a] = prev[layout.ut(src) + a];
+        }
+        for a in 0..NX {
+            w[layout.xt(tau) + a] = prev[layout.xt(src) + a] + gain * spec.period_offset[a];
+        }
+    }
+    for k in 1..nn {
+        let s = layout.x(k + 1);
+        w[layout.x(k)..layout.x(k) + NX].copy_from_slice(&prev[s..s + NX]);
+    }
+    // The appended terminal state sits on the (shifted) reference, so the terminal
+    // equality x(N) = x_T(N mod T) + ⌊N/T⌋·offset holds for the candidate.
+    let wrap = spec.wrap(nn);
+    for a in 0..NX {
+        w[layout.x(nn) + a] = w[layout.xt(nn % tt) + a] + wrap[a];
+    }
+    let own_y = shift_output(spec, &prev[layout.yt()..layout.yt() + layout.y_len()]);
+    w[layout.yt()..layout.yt() + layout.y_len()].copy_from_slice(&own_y);
+    w
+}
+
+/// `y^pr(τ) = y(τ+1)` cyclically, with the period's gain on the element that wraps around.
+///
+/// Departure from the authors' code: it adds the 2π to element `T−2` instead of `T−1`
+/// (visible as a constant change cost of ≈ 8.4e-4 from t = 1 on); we follow the paper.
+pub fn shift_output<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    y: &[f64],
+) -> Vec<f64> {
+    let p = spec.p();
+    let tt = spec.period;
+    let mut out = vec![0.0; y.len()];
+    for tau in 0..tt {
+        let src = (tau + 1) % tt;
+        for (c, &o) in spec.outputs.iter().enumerate() {
+            let gain = if tau + 1 == tt {
+                spec.period_offset[o]
+            } else {
+                0.0
+            };
+            out[tau * p + c] = y[src * p + c] + gain;
+        }
+    }
+    out
+}
+
+fn put(w: &mut [f64], at: usize, v: &[f64]) {
+    w[at..at + v.len()].copy_from_slice(v);
+}

@@ -1,0 +1,529 @@
+//! Convex QP backends for the inner (ADMM) subproblems.
+//!
+//! The problem is
+//! `min ½ xᵀPx + qᵀx  s.t.  A_eq x = b_eq,  lb ≤ x ≤ ub`
+//! with `P` given by its upper triangle. Inside ADMM only `q` changes, so a backend is
+//! [`setup`](QpBackend::setup) once per outer iteration and then
+//! [`update_q`](QpBackend::update_q)'d: the matrices are never rebuilt in the inner loop.
+
+use crate::sparse::Triplets;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
+
+/// One QP's data. Infinite bounds mean "no bound".
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct QpData {
+    /// Upper triangle of the (positive definite) Hessian, `n × n`.
+    pub p_upper: Triplets,
+    /// Linear term, length `n`.
+    pub q: Vec<f64>,
+    /// Equality constraint matrix, `m_eq × n`.
+    pub a_eq: Triplets,
+    /// Equality right-hand side, length `m_eq`.
+    pub b_eq: Vec<f64>,
+    /// Lower bounds, length `n` (`-inf` for none).
+    pub lb: Vec<f64>,
+    /// Upper bounds, length `n` (`+inf` for none).
+    pub ub: Vec<f64>,
+}
+
+/// How a QP solve ended. Non-convergence is a status, not an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub enum QpStatus {
+    /// Solved to the requested accuracy.
+    Solved,
+    /// Solved to reduced accuracy; the solution is used.
+    AlmostSolved,
+    /// Iteration or time limit reached.
+    MaxIterations,
+    /// Certified (or nearly certified) infeasible.
+    Infeasible,
+    /// The backend failed numerically.
+    NumericalError,
+}
+
+impl QpStatus {
+    /// Whether the returned point may be used as a solution.
+    pub fn usable(self) -> bool {
+        matches!(self, QpStatus::Solved | QpStatus::AlmostSolved)
+    }
+}
+
+/// Result of one solve.
+#[derive(Debug, Clone)]
+pub struct QpSolution {
+    /// Status.
+    pub status: QpStatus,
+    /// Primal solution, length `n`.
+    pub x: Vec<f64>,
+    /// Multipliers of the equality rows, in the convention `Px + q + A_eqᵀ y = 0` (plus
+    /// bound terms), i.e. for the Lagrangian `f + yᵀ(A_eq x − b_eq)`.
+    pub y_eq: Vec<f64>,
+    /// Backend iterations.
+    pub iterations: u32,
+}
+
+/// A QP solver that is set up once and re-solved with new linear terms.
+pub trait QpBackend: Send {
+    /// Build the solver for `data` (matrices, bounds and the initial `q`).
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError>;
+    /// Replace the linear term; the matrices stay.
+    fn update_q(&mut self, q: &[f64]);
+    /// Solve with the current data.
+    fn solve(&mut self) -> QpSolution;
+}
+
+/// Setting a backend up failed (malformed data); distinct from a solve that does not converge.
+#[derive(Debug, thiserror::Error)]
+#[error("QP setup failed: {0}")]
+pub struct QpSetupError(pub String);
+
+/// Clarabel (interior point) backend with a small presolve.
+///
+/// Two transformations keep the QP the same while making it solvable for an interior-point
+/// method (Clarabel's own presolve would forbid `update_q`):
+/// - **Elimination.** Variables with `lb = ub` are substituted; then, repeatedly, an
+///   equality row with a single free variable fixes that variable, and a row with none is
+///   checked and dropped. The constellation's reference (r_T, v_T, u_T pinned) makes the
+///   radial rows of the reference dynamics two equations for one unknown ω_T(τ): linearly
+///   dependent rows, on which Clarabel stalls at its iteration limit. The multipliers of
+///   eliminated rows are recovered from stationarity of the variable they fixed.
+/// - **Column scaling** `x = D x̃` with `D_k` the half-width of a finite bound interval
+///   (capped at 1): thrusts bounded by ±2.4e-7 (internal units) next to angles of order one,
+///   with bound multipliers of order 1e6, otherwise stall it too.
+pub struct ClarabelQp {
+    settings: DefaultSettings<f64>,
+    solver: Option<DefaultSolver<f64>>,
+    pre: Presolved,
+    q: Vec<f64>,
+    q_reduced: Vec<f64>,
+}
+
+/// The reduced problem's bookkeeping.
+#[derive(Default)]
+struct Presolved {
+    m_eq: usize,
+    /// Original index of each reduced variable.
+    free: Vec<usize>,
+    /// Scale of each reduced variable.
+    scale: Vec<f64>,
+    /// Values of eliminated variables (zero at free positions).
+    x_fixed: Vec<f64>,
+    /// `P x_fixed` (full length): the fixed variables' contribution to the free gradient.
+    p_x_fixed: Vec<f64>,
+    /// Equality rows kept, in order (original indices).
+    kept: Vec<usize>,
+    /// Rows that fixed a variable: (row, column, coefficient), in elimination order.
+    eliminated: Vec<(usize, usize, f64)>,
+    /// Rows as sparse lists (duplicates summed).
+    rows: Vec<Vec<(usize, f64)>>,
+    /// Full `P` (upper triangle) for multiplier recovery.
+    p_upper: Triplets,
+    /// Presolve proved the constraints inconsistent.
+    infeasible: bool,
+}
+
+impl Default for ClarabelQp {
+    fn default() -> Self {
+        Self::new(
+            DefaultSettingsBuilder::default()
+                .verbose(false)
+                // Updating q in place is only allowed when Clarabel did not transform the problem.
+                .presolve_enable(false)
+                .input_sparse_dropzeros(false)
+                .tol_gap_abs(1e-9)
+                .tol_gap_rel(1e-9)
+                .tol_feas(1e-9)
+                .max_iter(400)
+                .build()
+                .expect("static Clarabel settings are valid"),
+        )
+    }
+}
+
+impl ClarabelQp {
+    /// A backend with the given Clarabel settings (presolve must be off for updates).
+    pub fn new(settings: DefaultSettings<f64>) -> Self {
+        Self {
+            settings,
+            solver: None,
+            pre: Presolved::default(),
+            q: Vec::new(),
+            q_reduced: Vec::new(),
+        }
+    }
+
+    fn reduce_q(&mut self) {
+        let pre = &self.pre;
+        self.q_reduced.clear();
+        self.q_reduced.extend(
+            pre.free
+                .iter()
+                .zip(&pre.scale)
+                .map(|(&k, &d)| (self.q[k] + pre.p_x_fixed[k]) * d),
+        );
+    }
+}
+
+fn presolve(data: &QpData) -> Presolved {
+    let n = data.q.len();
+    let m_eq = data.b_eq.len();
+    let mut rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m_eq];
+    {
+        let csr = {
+            let mut t = Triplets::new(data.a_eq.cols, data.a_eq.rows);
+            for k in 0..data.a_eq.v.len() {
+                t.push_unchecked(data.a_eq.j[k], data.a_eq.i[k], data.a_eq.v[k]);
+            }
+            t.to_csc() // columns of Aᵀ = rows of A, sorted and summed
+        };
+        for (r, row) in rows.iter_mut().enumerate() {
+            for p in csr.colptr[r]..csr.colptr[r + 1] {
+                if csr.nzval[p] != 0.0 {
+                    row.push((csr.rowval[p], csr.nzval[p]));
+                }
+            }
+        }
+    }
+    let mut fixed: Vec<bool> = (0..n).map(|k| data.lb[k] == data.ub[k]).collect();
+    let mut x_fixed: Vec<f64> = (0..n)
+        .map(|k| if fixed[k] { data.lb[k] } else { 0.0 })
+        .collect();
+    let mut alive = vec![true; m_eq];
+    let mut eliminated = Vec::new();
+    let mut infeasible = false;
+    loop {
+        let mut changed = false;
+        for r in 0..m_eq {
+            if !alive[r] {
+                continue;
+            }
+            let mut free_entry = None;
+            let mut n_free = 0;
+            let mut rhs = data.b_eq[r];
+            let mut size = data.b_eq[r].abs();
+            for &(c, a) in &rows[r] {
+                if fixed[c] {
+                    rhs -= a * x_fixed[c];
+                    size = size.max((a * x_fixed[c]).abs());
+                } else {
+                    n_free += 1;
+                    free_entry = Some((c, a));
+                }
+            }
+            let tol = 1e-9 * (1.0 + size);
+            match (n_free, free_entry) {
+                (0, _) => {
+                    if rhs.abs() > tol {
+                        infeasible = true;
+                    }
+                    alive[r] = false;
+                    changed = true;
+                }
+                (1, Some((c, a))) => {
+                    let mut v = rhs / a;
+                    let slack = tol / a.abs();
+                    if v < data.lb[c] - slack || v > data.ub[c] + slack {
+                        infeasible = true;
+                    }
+                    v = v.clamp(data.lb[c], data.ub[c]);
+                    fixed[c] = true;
+                    x_fixed[c] = v;
+                    alive[r] = false;
+                    eliminated.push((r, c, a));
+                    changed = true;
+                }
+                _ => {}
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    let free: Vec<usize> = (0..n).filter(|&k| !fixed[k]).collect();
+    let scale = free
+        .iter()
+        .map(|&k| {
+            let half = 0.5 * (data.ub[k] - data.lb[k]);
+            if half.is_finite() && half > 0.0 {
+                half.min(1.0)
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let mut p_x_fixed = vec![0.0; n];
+    data.p_upper.sym_upper_mul_add(&x_fixed, &mut p_x_fixed);
+    Presolved {
+        m_eq,
+        free,
+        scale,
+        x_fixed,
+        p_x_fixed,
+        kept: (0..m_eq).filter(|&r| alive[r]).collect(),
+        eliminated,
+        rows,
+        p_upper: data.p_upper.clone(),
+        infeasible,
+    }
+}
+
+impl QpBackend for ClarabelQp {
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
+        let n = data.q.len();
+        let m_eq = data.b_eq.len();
+        if data.p_upper.rows != n || data.p_upper.cols != n {
+            return Err(QpSetupError(format!(
+                "P is {}x{}, q has {n} entries",
+                data.p_upper.rows, data.p_upper.cols
+            )));
+        }
+        if data.a_eq.rows != m_eq || data.a_eq.cols != n || data.lb.len() != n || data.ub.len() != n
+        {
+            return Err(QpSetupError("constraint dimensions do not match".into()));
+        }
+        if data
+            .q
+            .iter()
+            .chain(&data.b_eq)
+            .chain(&data.p_upper.v)
+            .chain(&data.a_eq.v)
+            .any(|v| !v.is_finite())
+        {
+            return Err(QpSetupError("non-finite entry in P, q, A or b".into()));
+        }
+        let pre = presolve(data);
+        let nr = pre.free.len();
+        let mut pos = vec![usize::MAX; n];
+        for (k, &c) in pre.free.iter().enumerate() {
+            pos[c] = k;
+        }
+        // Rows: kept equalities (zero cone) with the eliminated variables moved to the
+        // right-hand side, then finite bounds of free variables (non-negative cone).
+        let mut a = Triplets::new(0, nr);
+        let mut b = Vec::new();
+        for (row, &r) in pre.kept.iter().enumerate() {
+            let mut rhs = data.b_eq[r];
+            for &(c, v) in &pre.rows[r] {
+                if pos[c] == usize::MAX {
+                    rhs -= v * pre.x_fixed[c];
+                } else {
+                    a.push_unchecked(row, pos[c], v * pre.scale[pos[c]]);
+                }
+            }
+            b.push(rhs);
+        }
+        let zero_rows = b.len();
+        for (k, &c) in pre.free.iter().enumerate() {
+            if data.ub[c].is_finite() {
+                a.push_unchecked(b.len(), k, 1.0);
+                b.push(data.ub[c] / pre.scale[k]);
+            }
+        }
+        for (k, &c) in pre.free.iter().enumerate() {
+            if data.lb[c].is_finite() {
+                a.push_unchecked(b.len(), k, -1.0);
+                b.push(-data.lb[c] / pre.scale[k]);
+            }
+        }
+        a.rows = b.len();
+        let mut cones = Vec::with_capacity(2);
+        if zero_rows > 0 {
+            cones.push(SupportedConeT::ZeroConeT(zero_rows));
+        }
+        if b.len() > zero_rows {
+            cones.push(SupportedConeT::NonnegativeConeT(b.len() - zero_rows));
+        }
+        let mut p = Triplets::new(nr, nr);
+        for k in 0..data.p_upper.v.len() {
+            let (i, j) = (data.p_upper.i[k], data.p_upper.j[k]);
+            if pos[i] != usize::MAX && pos[j] != usize::MAX {
+                p.push_sym_upper(
+                    pos[i],
+                    pos[j],
+                    data.p_upper.v[k] * pre.scale[pos[i]] * pre.scale[pos[j]],
+                );
+            }
+        }
+        let p: CscMatrix<f64> = p.to_csc();
+        let a: CscMatrix<f64> = a.to_csc();
+        self.pre = pre;
+        self.q = data.q.clone();
+        self.reduce_q();
+        let solver = DefaultSolver::new(&p, &self.q_reduced, &a, &b, &cones, self.settings.clone())
+            .map_err(|e| QpSetupError(e.to_string()))?;
+        self.solver = Some(solver);
+        Ok(())
+    }
+
+    fn update_q(&mut self, q: &[f64]) {
+        self.q.copy_from_slice(q);
+        self.reduce_q();
+        let solver = self.solver.as_mut().expect("update_q before setup");
+        // Cannot fail: Clarabel's presolve is off and the length is the one given at setup.
+        solver
+            .update_q(&self.q_reduced)
+            .expect("q update allowed: presolve disabled");
+    }
+
+    fn solve(&mut self) -> QpSolution {
+        let pre = &self.pre;
+        if pre.infeasible {
+            return QpSolution {
+                status: QpStatus::Infeasible,
+                x: pre.x_fixed.clone(),
+                y_eq: vec![0.0; pre.m_eq],
+                iterations: 0,
+            };
+        }
+        let solver = self.solver.as_mut().expect("solve before setup");
+        solver.solve();
+        let s = &solver.solution;
+        let status = match s.status {
+            SolverStatus::Solved => QpStatus::Solved,
+            SolverStatus::AlmostSolved => QpStatus::AlmostSolved,
+            SolverStatus::MaxIterations
+            | SolverStatus::MaxTime
+            | SolverStatus::InsufficientProgress => QpStatus::MaxIterations,
+            SolverStatus::PrimalInfeasible
+            | SolverStatus::DualInfeasible
+            | SolverStatus::AlmostPrimalInfeasible
+            | SolverStatus::AlmostDualInfeasible => QpStatus::Infeasible,
+            _ => QpStatus::NumericalError,
+        };
+        let mut x = pre.x_fixed.clone();
+        for (k, &c) in pre.free.iter().enumerate() {
+            x[c] = s.x[k] * pre.scale[k];
+        }
+        let mut y = vec![0.0; pre.m_eq];
+        for (row, &r) in pre.kept.iter().enumerate() {
+            y[r] = s.z[row];
+        }
+        // Stationarity residual g = Px + q + Aᵀy of the kept rows; an eliminated row's
+        // multiplier makes its variable's entry vanish. Later eliminations never touch
+        // earlier-fixed columns' rows, so reverse order resolves each in one pass.
+        let mut g = self.q.clone();
+        pre.p_upper.sym_upper_mul_add(&x, &mut g);
+        for &r in &pre.kept {
+            for &(c, v) in &pre.rows[r] {
+                g[c] += v * y[r];
+            }
+        }
+        for &(r, c, a) in pre.eliminated.iter().rev() {
+            y[r] = -g[c] / a;
+            for &(cc, v) in &pre.rows[r] {
+                g[cc] += v * y[r];
+            }
+        }
+        QpSolution {
+            status,
+            x,
+            y_eq: y,
+            iterations: s.iterations,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> QpData {
+        // min ½(x0² + 2x1² + x2²) + x0x1 + q·x s.t. x0 + x1 + x2 = 1, -0.2 ≤ x ≤ 0.6
+        let mut p = Triplets::new(3, 3);
+        p.push(0, 0, 1.0);
+        p.push(1, 1, 2.0);
+        p.push(2, 2, 1.0);
+        p.push(0, 1, 0.5);
+        let mut a = Triplets::new(1, 3);
+        for k in 0..3 {
+            a.push(0, k, 1.0);
+        }
+        QpData {
+            p_upper: p,
+            q: vec![0.1, -0.3, 0.2],
+            a_eq: a,
+            b_eq: vec![1.0],
+            lb: vec![-0.2; 3],
+            ub: vec![0.6, 0.6, f64::INFINITY],
+        }
+    }
+
+    /// Reusing a solver through `update_q` must give what a fresh build gives. Both are
+    /// interior-point solutions to a 1e-9 gap, but the reused one keeps the cost scaling
+    /// Clarabel chose for the first `q`, so they agree to the solver's accuracy, not bitwise:
+    /// 1e-7 is two orders above the observed differences.
+    #[test]
+    fn clarabel_updated_q_matches_fresh_solver_works() {
+        let mut data = small();
+        let mut reused = ClarabelQp::default();
+        reused.setup(&data).unwrap();
+        let _ = reused.solve();
+        // Non-degenerate cases (active bounds with unique multipliers, an interior point): where
+        // more bounds are active than there are free directions the multiplier is not unique.
+        for q in [
+            [1.3, -1.0, 0.5],
+            [-2.0, 0.3, 0.0],
+            [0.2, 0.0, 0.4],
+            [0.05, 0.05, 0.05],
+        ] {
+            reused.update_q(&q);
+            let a = reused.solve();
+            data.q = q.to_vec();
+            let mut fresh = ClarabelQp::default();
+            fresh.setup(&data).unwrap();
+            let b = fresh.solve();
+            assert_eq!(a.status, QpStatus::Solved);
+            for k in 0..3 {
+                assert!((a.x[k] - b.x[k]).abs() < 1e-7, "{:?} vs {:?}", a.x, b.x);
+            }
+            assert!(
+                (a.y_eq[0] - b.y_eq[0]).abs() < 1e-7,
+                "q {q:?}: {} vs {} ({:?} {:?}) x {:?} {:?}",
+                a.y_eq[0],
+                b.y_eq[0],
+                a.status,
+                b.status,
+                a.x,
+                b.x
+            );
+        }
+    }
+
+    /// The equality multiplier follows `Px + q + Aᵀy = 0` on the free coordinates.
+    #[test]
+    fn clarabel_equality_multiplier_sign_works() {
+        let mut p = Triplets::new(2, 2);
+        p.push(0, 0, 1.0);
+        p.push(1, 1, 1.0);
+        let mut a = Triplets::new(1, 2);
+        a.push(0, 0, 1.0);
+        a.push(0, 1, 1.0);
+        let data = QpData {
+            p_upper: p,
+            q: vec![0.0, 0.0],
+            a_eq: a,
+            b_eq: vec![2.0],
+            lb: vec![f64::NEG_INFINITY; 2],
+            ub: vec![f64::INFINITY; 2],
+        };
+        let mut s = ClarabelQp::default();
+        s.setup(&data).unwrap();
+        let sol = s.solve();
+        // x = (1, 1); stationarity 1 + y = 0.
+        assert!((sol.x[0] - 1.0).abs() < 1e-8);
+        assert!((sol.y_eq[0] + 1.0).abs() < 1e-7, "y = {}", sol.y_eq[0]);
+    }
+
+    #[test]
+    fn infeasible_qp_is_a_status_works() {
+        let mut data = small();
+        data.b_eq = vec![10.0];
+        data.ub = vec![0.6; 3];
+        let mut s = ClarabelQp::default();
+        s.setup(&data).unwrap();
+        assert!(!s.solve().status.usable());
+    }
+}

@@ -1,0 +1,449 @@
+//! One agent's decentralized SQP with inner ADMM (Stomberg et al., as in the authors' code).
+//!
+//! Per step: warm start, exchange plans (neighbours' copies start at the owners' candidate
+//! outputs), then `L` outer iterations, each linearizing at `w^l`, convexifying the
+//! Hessian and running `K` ADMM iterations of
+//! `min ½dᵀ(H+ρI)d + (∇f + γ + ρ(w^l − z̄))ᵀd  s.t.  J d = −c,  lb ≤ w^l + d ≤ ub`
+//! followed by owner-based averaging of shared variables and `γ += ρ(w − z̄)`.
+//! Every variable takes part in the consensus (unshared ones have `z̄ = w`), so the ρ-term
+//! is a proximal term on them, as in the authors' scheme.
+
+use crate::convexify::Convexifier;
+use crate::nlp::Nlp;
+use crate::problem::{
+    build_nlp, shift_output, warm_start_initial, warm_start_shifted, CooperationObjective, Layout,
+    MpcSpec,
+};
+use crate::qp::{ClarabelQp, QpBackend, QpData};
+use crate::transport::{Transport, TransportError};
+use dyncoop_dynamics::{Dynamics, Sampled};
+use dyncoop_protocol::{
+    AgentId, Consensus, Header, Key, Kind, Message, Payload, Plan, Proposal, PROTOCOL_VERSION,
+};
+use nalgebra::SVector;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Iteration scheme.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverSettings {
+    /// Outer (SQP) iterations `L`.
+    pub sqp_iterations: usize,
+    /// Inner (ADMM) iterations `K`.
+    pub admm_iterations: usize,
+    /// ADMM penalty `ρ`.
+    pub rho: f64,
+}
+
+/// What one step produced, for the plant and the run's records.
+#[derive(Debug, Clone)]
+pub struct StepReport {
+    /// Input to apply now (internal units).
+    pub u0: Vec<f64>,
+    /// The local solution of the last QP (the authors' `MPC_sol`).
+    pub w: Vec<f64>,
+    /// Cost parts at `w`: tracking, cooperation, change.
+    pub cost: [f64; 3],
+    /// QPs that failed and fell back to the candidate.
+    pub qp_fallbacks: u32,
+    /// QP solves.
+    pub qp_solves: u32,
+    /// Backend iterations summed over the step's QPs.
+    pub qp_iterations: u64,
+    /// Outer iterations in which the constraint curvature was dropped.
+    pub dropped_curvature: u32,
+    /// Largest `|w − z̄|` over shared variables after each inner iteration (`L·K` values).
+    pub consensus_residual: Vec<f64>,
+    /// Wall time of the local computation (excluding waits is not attempted), s.
+    pub wall_time: f64,
+}
+
+/// The solver state one agent keeps across steps.
+pub struct AgentSolver<M, const NX: usize, const NU: usize> {
+    id: AgentId,
+    run: u64,
+    model: Sampled<M, NX, NU>,
+    spec: MpcSpec<NX, NU>,
+    coop: Arc<dyn CooperationObjective>,
+    settings: SolverSettings,
+    layout: Layout,
+    epoch: u32,
+    /// Holder sets of every owner's outputs in the current topology (owner included).
+    holders: BTreeMap<AgentId, BTreeSet<AgentId>>,
+    prev: Option<Vec<f64>>,
+    lambda: Vec<f64>,
+    gamma: Vec<f64>,
+    y_pr: Option<Vec<f64>>,
+    omit_change_once: bool,
+    convexifier: Convexifier,
+    qp: Box<dyn QpBackend>,
+}
+
+impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize>
+    AgentSolver<M, NX, NU>
+{
+    /// A solver for agent `id` with neighbours `neighbours` in a topology given by all
+    /// agents' neighbour sets (`topology`, which must contain `id`).
+    pub fn new(
+        id: AgentId,
+        run: u64,
+        model: Sampled<M, NX, NU>,
+        spec: MpcSpec<NX, NU>,
+        coop: Arc<dyn CooperationObjective>,
+        settings: SolverSettings,
+        topology: &[(AgentId, Vec<AgentId>)],
+    ) -> Self {
+        let neighbours = neighbours_of(id, topology);
+        let layout = Layout::new(spec.horizon, spec.period, NX, NU, spec.p(), &neighbours);
+        let n = layout.n;
+        let m_eq = NX * (spec.horizon + spec.period) + spec.period * spec.p() + NX;
+        Self {
+            id,
+            run,
+            model,
+            spec,
+            coop,
+            settings,
+            layout,
+            epoch: 0,
+            holders: holders_of(topology),
+            prev: None,
+            lambda: vec![0.0; m_eq],
+            gamma: vec![0.0; n],
+            y_pr: None,
+            omit_change_once: false,
+            convexifier: Convexifier::default(),
+            qp: Box::new(ClarabelQp::default()),
+        }
+    }
+
+    /// Replace the QP backend (e.g. to compare backends).
+    pub fn with_backend(mut self, qp: Box<dyn QpBackend>) -> Self {
+        self.qp = qp;
+        self
+    }
+
+    /// Agent id.
+    pub fn id(&self) -> AgentId {
+        self.id
+    }
+
+    /// Current variable layout.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    /// Problem specification.
+    pub fn spec(&self) -> &MpcSpec<NX, NU> {
+        &self.spec
+    }
+
+    /// Adopt a new topology from the next step on (a step boundary).
+    ///
+    /// Copies of departed neighbours are dropped, the cooperation objective is re-formed on
+    /// the new neighbour set, the change penalty is omitted in the next step, and the ADMM
+    /// multipliers of every shared variable whose holder set changed restart from zero: the
+    /// old ones belong to a consensus constraint that no longer exists. (The authors' code
+    /// keeps the penalty and reuses multipliers that then belong to other variables.)
+    pub fn set_topology(&mut self, epoch: u32, topology: &[(AgentId, Vec<AgentId>)]) {
+        let new_holders = holders_of(topology);
+        let neighbours = neighbours_of(self.id, topology);
+        let layout = Layout::new(
+            self.spec.horizon,
+            self.spec.period,
+            NX,
+            NU,
+            self.spec.p(),
+            &neighbours,
+        );
+        let own = self.layout.yt();
+        let own_len = own; // everything before the copies is the agent's own variables
+        let mut gamma = vec![0.0; layout.n];
+        let mut prev = self.prev.as_ref().map(|_| vec![0.0; layout.n]);
+        let ylen = layout.y_len();
+        gamma[..own_len + ylen].copy_from_slice(&self.gamma[..own_len + ylen]);
+        if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
+            p[..own_len + ylen].copy_from_slice(&old[..own_len + ylen]);
+        }
+        if self.holders.get(&self.id) != new_holders.get(&self.id) {
+            gamma[own..own + ylen].iter_mut().for_each(|g| *g = 0.0);
+        }
+        for &(j, start) in &layout.copies {
+            if let Some(old_start) = self.layout.copy(j) {
+                if self.holders.get(&j) == new_holders.get(&j) {
+                    gamma[start..start + ylen]
+                        .copy_from_slice(&self.gamma[old_start..old_start + ylen]);
+                }
+                if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
+                    p[start..start + ylen].copy_from_slice(&old[old_start..old_start + ylen]);
+                }
+            }
+        }
+        self.layout = layout;
+        self.gamma = gamma;
+        self.prev = prev;
+        self.holders = new_holders;
+        self.epoch = epoch;
+        self.omit_change_once = true;
+    }
+
+    fn header(&self, step: u32, outer: usize, inner: usize) -> Header {
+        Header {
+            version: PROTOCOL_VERSION,
+            run: self.run,
+            sender: self.id,
+            epoch: self.epoch,
+            step,
+            outer: outer as u16,
+            inner: inner as u16,
+        }
+    }
+
+    fn key(&self, from: AgentId, kind: Kind, step: u32, outer: usize, inner: usize) -> Key {
+        Key {
+            sender: from,
+            kind,
+            epoch: self.epoch,
+            step,
+            outer: outer as u16,
+            inner: inner as u16,
+        }
+    }
+
+    /// The NLP this agent would solve at step `t` for measurement `x0`, with the given
+    /// candidate (its copies already synchronized). Exposed for the centralized oracle.
+    pub fn nlp(&self, x0: &SVector<f64, NX>) -> Nlp<M, NX, NU> {
+        let omit = self.omit_change_once || self.prev.is_none();
+        let y_pr = if omit { None } else { self.y_pr.as_deref() };
+        build_nlp(
+            self.model.clone(),
+            &self.spec,
+            &self.layout,
+            self.id,
+            x0,
+            y_pr,
+            self.coop.as_ref(),
+        )
+    }
+
+    /// The candidate (warm start) for the coming step, before plans are exchanged.
+    pub fn candidate(&self, x0: &SVector<f64, NX>) -> Vec<f64> {
+        match &self.prev {
+            Some(p) => warm_start_shifted(&self.spec, &self.layout, p),
+            None => warm_start_initial(&self.model, &self.spec, &self.layout, x0),
+        }
+    }
+
+    /// Solve step `t` together with the neighbours reachable through `tr`.
+    pub fn step(
+        &mut self,
+        t: u32,
+        x0: &SVector<f64, NX>,
+        tr: &mut dyn Transport,
+    ) -> Result<StepReport, TransportError> {
+        let started = Instant::now();
+        let lay = self.layout.clone();
+        let (n, ylen, yt) = (lay.n, lay.y_len(), lay.yt());
+        let neighbours = lay.neighbours();
+        let mut w = self.candidate(x0);
+
+        // Plans: every neighbour's copy of my output starts at my candidate output.
+        let plan = Message {
+            header: self.header(t, 0, 0),
+            payload: Payload::Plan(Plan {
+                cooperation_output: w[yt..yt + ylen].to_vec(),
+                predicted_states: w[lay.x(1)..lay.x(lay.horizon) + NX].to_vec(),
+            }),
+        };
+        for &j in &neighbours {
+            tr.send(j, &plan)?;
+        }
+        for &(j, start) in &lay.copies {
+            let m = tr.recv(self.key(j, Kind::Plan, t, 0, 0))?;
+            let Payload::Plan(p) = m.payload else {
+                unreachable!("key matched a plan")
+            };
+            check_len(j, "plan", p.cooperation_output.len(), ylen)?;
+            w[start..start + ylen].copy_from_slice(&p.cooperation_output);
+        }
+
+        let nlp = self.nlp(x0);
+        let candidate = w.clone();
+        let mut w_local = w.clone();
+        let mut report = StepReport {
+            u0: Vec::new(),
+            w: Vec::new(),
+            cost: [0.0; 3],
+            qp_fallbacks: 0,
+            qp_solves: 0,
+            qp_iterations: 0,
+            dropped_curvature: 0,
+            consensus_residual: Vec::with_capacity(
+                self.settings.sqp_iterations * self.settings.admm_iterations,
+            ),
+            wall_time: 0.0,
+        };
+        let rho = self.settings.rho;
+        let holders_me: Vec<AgentId> = self
+            .holders
+            .get(&self.id)
+            .map(|s| s.iter().copied().collect())
+            .unwrap_or_else(|| vec![self.id]);
+        let mut q = vec![0.0; n];
+        for l in 0..self.settings.sqp_iterations {
+            let lin = nlp.linearize(&w, &self.lambda);
+            let (mut p, info) = self.convexifier.convexify(
+                n,
+                &lin.h_cost,
+                &lin.h_constraints,
+                lin.multipliers_zero,
+            );
+            report.dropped_curvature += info.dropped_curvature as u32;
+            for k in 0..n {
+                p.push(k, k, rho);
+            }
+            let data = QpData {
+                p_upper: p,
+                q: lin.grad.clone(),
+                b_eq: lin.c.iter().map(|c| -c).collect(),
+                a_eq: lin.jac,
+                lb: (0..n).map(|k| nlp.lb[k] - w[k]).collect(),
+                ub: (0..n).map(|k| nlp.ub[k] - w[k]).collect(),
+            };
+            let ready = match self.qp.setup(&data) {
+                Ok(()) => true,
+                Err(e) => {
+                    tracing::warn!(agent = self.id, step = t, outer = l, error = %e, "QP setup failed; using the candidate");
+                    false
+                }
+            };
+            let mut zbar = w.clone();
+            for k in 0..self.settings.admm_iterations {
+                report.qp_solves += 1;
+                let mut ok = false;
+                if ready {
+                    for i in 0..n {
+                        q[i] = lin.grad[i] + self.gamma[i] + rho * (w[i] - zbar[i]);
+                    }
+                    self.qp.update_q(&q);
+                    let sol = self.qp.solve();
+                    report.qp_iterations += sol.iterations as u64;
+                    if sol.status.usable() {
+                        for i in 0..n {
+                            w_local[i] = w[i] + sol.x[i];
+                        }
+                        self.lambda.copy_from_slice(&sol.y_eq);
+                        ok = true;
+                    } else {
+                        tracing::warn!(agent = self.id, step = t, outer = l, inner = k, status = ?sol.status, "local QP failed; falling back to the shifted candidate");
+                    }
+                }
+                if !ok {
+                    report.qp_fallbacks += 1;
+                    w_local.copy_from_slice(&candidate);
+                }
+
+                // Consensus, owner-based: holders send me their copies of my outputs, I
+                // average (in ascending id order, so every run sums identically) and reply.
+                for &(j, start) in &lay.copies {
+                    let msg = Message {
+                        header: self.header(t, l, k),
+                        payload: Payload::Proposal(Proposal {
+                            to: j,
+                            values: w_local[start..start + ylen].to_vec(),
+                        }),
+                    };
+                    tr.send(j, &msg)?;
+                }
+                let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
+                for &j in &neighbours {
+                    let m = tr.recv(self.key(j, Kind::Proposal, t, l, k))?;
+                    let Payload::Proposal(p) = m.payload else {
+                        unreachable!("key matched a proposal")
+                    };
+                    check_len(j, "proposal", p.values.len(), ylen)?;
+                    proposals.insert(j, p.values);
+                }
+                let mut avg = vec![0.0; ylen];
+                for &h in &holders_me {
+                    let src: &[f64] = if h == self.id {
+                        &w_local[yt..yt + ylen]
+                    } else {
+                        &proposals[&h]
+                    };
+                    for (a, v) in avg.iter_mut().zip(src) {
+                        *a += v;
+                    }
+                }
+                let count = holders_me.len() as f64;
+                avg.iter_mut().for_each(|a| *a /= count);
+                let reply = Message {
+                    header: self.header(t, l, k),
+                    payload: Payload::Consensus(Consensus {
+                        values: avg.clone(),
+                    }),
+                };
+                for &j in &neighbours {
+                    tr.send(j, &reply)?;
+                }
+                zbar.copy_from_slice(&w_local);
+                zbar[yt..yt + ylen].copy_from_slice(&avg);
+                for &(j, start) in &lay.copies {
+                    let m = tr.recv(self.key(j, Kind::Consensus, t, l, k))?;
+                    let Payload::Consensus(c) = m.payload else {
+                        unreachable!("key matched a consensus")
+                    };
+                    check_len(j, "consensus", c.values.len(), ylen)?;
+                    zbar[start..start + ylen].copy_from_slice(&c.values);
+                }
+                let mut residual = 0.0f64;
+                for i in yt..n {
+                    let r = w_local[i] - zbar[i];
+                    self.gamma[i] += rho * r;
+                    residual = residual.max(r.abs());
+                }
+                report.consensus_residual.push(residual);
+            }
+            w.copy_from_slice(&zbar);
+        }
+        report.cost = nlp.cost_parts(&w_local);
+        report.u0 = w_local[lay.u(0)..lay.u(0) + NU].to_vec();
+        self.y_pr = Some(shift_output(&self.spec, &w_local[yt..yt + ylen]));
+        self.prev = Some(w_local.clone());
+        self.omit_change_once = false;
+        report.w = w_local;
+        report.wall_time = started.elapsed().as_secs_f64();
+        Ok(report)
+    }
+}
+
+fn check_len(from: AgentId, what: &str, got: usize, want: usize) -> Result<(), TransportError> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(TransportError::Failed(format!(
+            "agent {from} sent a {what} with {got} values, expected {want}"
+        )))
+    }
+}
+
+/// Neighbours of `id` in `topology` (empty if absent).
+pub fn neighbours_of(id: AgentId, topology: &[(AgentId, Vec<AgentId>)]) -> Vec<AgentId> {
+    topology
+        .iter()
+        .find(|(a, _)| *a == id)
+        .map(|(_, n)| n.clone())
+        .unwrap_or_default()
+}
+
+fn holders_of(topology: &[(AgentId, Vec<AgentId>)]) -> BTreeMap<AgentId, BTreeSet<AgentId>> {
+    topology
+        .iter()
+        .map(|(a, n)| {
+            let mut s: BTreeSet<AgentId> = n.iter().copied().collect();
+            s.insert(*a);
+            (*a, s)
+        })
+        .collect()
+}

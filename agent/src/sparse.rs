@@ -1,0 +1,157 @@
+//! Sparse matrices as coordinate triplets, converted to CSC at the solver boundary.
+
+use clarabel::algebra::CscMatrix;
+
+/// A sparse matrix under construction: `(row, col, value)` triplets, duplicates summed.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Triplets {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// Row indices.
+    pub i: Vec<usize>,
+    /// Column indices.
+    pub j: Vec<usize>,
+    /// Values.
+    pub v: Vec<f64>,
+}
+
+impl Triplets {
+    /// Empty `rows × cols` matrix.
+    pub fn new(rows: usize, cols: usize) -> Self {
+        Self {
+            rows,
+            cols,
+            ..Default::default()
+        }
+    }
+
+    /// Add `v` at `(i, j)`. Explicit zeros are kept so a sparsity pattern stays fixed.
+    #[inline]
+    pub fn push(&mut self, i: usize, j: usize, v: f64) {
+        debug_assert!(
+            i < self.rows && j < self.cols,
+            "({i},{j}) outside {}x{}",
+            self.rows,
+            self.cols
+        );
+        self.i.push(i);
+        self.j.push(j);
+        self.v.push(v);
+    }
+
+    /// Add `v` at `(i, j)` while the row count is still growing (no bounds check).
+    #[inline]
+    pub fn push_unchecked(&mut self, i: usize, j: usize, v: f64) {
+        self.i.push(i);
+        self.j.push(j);
+        self.v.push(v);
+    }
+
+    /// Add a symmetric pair for `i != j`, or a diagonal entry; only the upper triangle is
+    /// stored, which is what Clarabel and QDLDL take.
+    #[inline]
+    pub fn push_sym_upper(&mut self, i: usize, j: usize, v: f64) {
+        if i <= j {
+            self.push(i, j, v);
+        } else {
+            self.push(j, i, v);
+        }
+    }
+
+    /// Remove all entries, keeping the allocation.
+    pub fn clear(&mut self) {
+        self.i.clear();
+        self.j.clear();
+        self.v.clear();
+    }
+
+    /// Append all entries of `other`, shifted by `(di, dj)`.
+    pub fn extend_shifted(&mut self, other: &Triplets, di: usize, dj: usize) {
+        for k in 0..other.v.len() {
+            self.push(other.i[k] + di, other.j[k] + dj, other.v[k]);
+        }
+    }
+
+    /// Compressed-column form with duplicates summed (zeros kept).
+    pub fn to_csc(&self) -> CscMatrix<f64> {
+        let mut colptr = vec![0usize; self.cols + 1];
+        for &j in &self.j {
+            colptr[j + 1] += 1;
+        }
+        for c in 0..self.cols {
+            colptr[c + 1] += colptr[c];
+        }
+        let nnz = self.v.len();
+        let mut rowval = vec![0usize; nnz];
+        let mut nzval = vec![0.0; nnz];
+        let mut next = colptr.clone();
+        for k in 0..nnz {
+            let c = self.j[k];
+            let p = next[c];
+            rowval[p] = self.i[k];
+            nzval[p] = self.v[k];
+            next[c] += 1;
+        }
+        // Sort each column by row and merge duplicates.
+        let mut out_colptr = vec![0usize; self.cols + 1];
+        let mut out_row = Vec::with_capacity(nnz);
+        let mut out_val = Vec::with_capacity(nnz);
+        let mut perm: Vec<usize> = Vec::new();
+        for c in 0..self.cols {
+            let (a, b) = (colptr[c], colptr[c + 1]);
+            perm.clear();
+            perm.extend(a..b);
+            perm.sort_by_key(|&p| rowval[p]);
+            let mut last: Option<usize> = None;
+            for &p in &perm {
+                if last == Some(rowval[p]) {
+                    *out_val.last_mut().unwrap() += nzval[p];
+                } else {
+                    out_row.push(rowval[p]);
+                    out_val.push(nzval[p]);
+                    last = Some(rowval[p]);
+                }
+            }
+            out_colptr[c + 1] = out_row.len();
+        }
+        CscMatrix::new(self.rows, self.cols, out_colptr, out_row, out_val)
+    }
+
+    /// `y += A x` (as if the full matrix were stored as given).
+    pub fn mul_add(&self, x: &[f64], y: &mut [f64]) {
+        for k in 0..self.v.len() {
+            y[self.i[k]] += self.v[k] * x[self.j[k]];
+        }
+    }
+
+    /// `y += A x` where only the upper triangle of a symmetric A is stored.
+    pub fn sym_upper_mul_add(&self, x: &[f64], y: &mut [f64]) {
+        for k in 0..self.v.len() {
+            let (i, j, v) = (self.i[k], self.j[k], self.v[k]);
+            y[i] += v * x[j];
+            if i != j {
+                y[j] += v * x[i];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn triplets_to_csc_sums_duplicates_works() {
+        let mut t = Triplets::new(3, 2);
+        t.push(2, 0, 1.0);
+        t.push(0, 0, 2.0);
+        t.push(2, 0, 3.0);
+        t.push(1, 1, 0.0);
+        let m = t.to_csc();
+        assert_eq!(m.colptr, vec![0, 2, 3]);
+        assert_eq!(m.rowval, vec![0, 2, 1]);
+        assert_eq!(m.nzval, vec![2.0, 4.0, 0.0]);
+    }
+}

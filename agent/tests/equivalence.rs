@@ -1,0 +1,207 @@
+//! Distributed ≡ centralized: with enough ADMM iterations, the decentralized SQP iterate
+//! equals the centralized SQP of the same stacked problem (same warm start, same
+//! convexification rule per agent, one QP per outer iteration).
+
+use dyncoop_agent::convexify::Convexifier;
+use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
+use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_agent::solver::AgentSolver;
+use dyncoop_agent::team::Team;
+use dyncoop_dynamics::Satellite;
+use dyncoop_protocol::Scenario;
+use nalgebra::SVector;
+use std::collections::BTreeSet;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The paper's scenario with `agents` satellites, horizon = period = `period` (sampling
+/// time chosen so the reference orbit stays the paper's 5640 s orbit), `L`, `K`.
+fn scenario(agents: usize, period: u32, l: u32, k: u32) -> Scenario {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../scenarios/satellites.toml"
+    ))
+    .unwrap();
+    let mut s = Scenario::parse(&text, "satellites.toml").unwrap();
+    s.agents.truncate(agents);
+    s.edges.retain(|e| e.iter().all(|&a| a as usize <= agents));
+    s.events.clear();
+    s.sampling_time = 5640.0 / period as f64;
+    s.mpc.horizon = period;
+    s.mpc.period = period;
+    s.mpc.sqp_iterations = l;
+    s.mpc.admm_iterations = k;
+    s.validate("test").unwrap();
+    s
+}
+
+struct Outcome {
+    /// max_i ‖w_admm,i − w_central,i‖∞ / max_i ‖w_central,i‖∞ over all variables.
+    rel_err: f64,
+    /// The same over the cooperation outputs (own and copies) only.
+    rel_err_y: f64,
+    /// Consensus residual after the first and the last inner iteration (max over agents).
+    residual_first: f64,
+    residual_last: f64,
+    fallbacks: u32,
+}
+
+fn compare(s: &Scenario) -> Outcome {
+    let setup = SatelliteSetup::from_scenario(s);
+    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
+    let topo = s.topology(&alive);
+    let make = || -> Vec<AgentSolver<Satellite, 4, 2>> {
+        s.agents
+            .iter()
+            .map(|a| {
+                AgentSolver::new(
+                    a.id,
+                    1,
+                    setup.model,
+                    setup.spec.clone(),
+                    Arc::new(setup.coop),
+                    setup.settings,
+                    &topo,
+                )
+            })
+            .collect()
+    };
+    let x0: Vec<SVector<f64, 4>> = s
+        .agents
+        .iter()
+        .map(|a| {
+            setup
+                .model
+                .scaling
+                .state_from_si(&SVector::from_column_slice(&a.x0))
+        })
+        .collect();
+
+    // Centralized: the same candidates with copies synchronized to the owners' outputs.
+    let solvers = make();
+    let nlps: Vec<_> = solvers.iter().zip(&x0).map(|(sv, x)| sv.nlp(x)).collect();
+    let mut cands: Vec<Vec<f64>> = solvers
+        .iter()
+        .zip(&x0)
+        .map(|(sv, x)| sv.candidate(x))
+        .collect();
+    for i in 0..solvers.len() {
+        let lay = solvers[i].layout().clone();
+        for &(j, start) in &lay.copies {
+            let o = solvers.iter().position(|v| v.id() == j).unwrap();
+            let ol = solvers[o].layout();
+            let src = cands[o][ol.yt()..ol.yt() + ol.y_len()].to_vec();
+            cands[i][start..start + lay.y_len()].copy_from_slice(&src);
+        }
+    }
+    let m_eq = nlps[0].m_eq();
+    let mut oracle: Vec<OracleAgent<'_, Satellite, 4, 2>> = solvers
+        .iter()
+        .enumerate()
+        .map(|(i, sv)| OracleAgent {
+            id: sv.id(),
+            nlp: &nlps[i],
+            layout: sv.layout(),
+            w: cands[i].clone(),
+            lambda: vec![0.0; m_eq],
+            convexifier: Convexifier::default(),
+        })
+        .collect();
+    let statuses = centralized_sqp(&mut oracle, setup.settings.sqp_iterations);
+    assert!(
+        statuses.iter().all(|s| s.usable()),
+        "centralized QPs: {statuses:?}"
+    );
+
+    let mut team = Team::new(make(), Duration::from_secs(120));
+    let reports = team.step(0, &x0).unwrap();
+    // Per block: (max abs difference, max magnitude).
+    let mut blocks = std::collections::BTreeMap::<&str, (f64, f64)>::new();
+    for (r, o) in reports.iter().zip(&oracle) {
+        let l = o.layout;
+        for (i, (a, b)) in r.w.iter().zip(&o.w).enumerate() {
+            let name = if i < l.x(1) {
+                "u"
+            } else if i < l.ut(0) {
+                ["x.r", "x.theta", "x.v", "x.omega"][(i - l.x(1)) % 4]
+            } else if i < l.yt() {
+                "reference"
+            } else {
+                "y"
+            };
+            let e = blocks.entry(name).or_insert((0.0, 0.0));
+            e.0 = e.0.max((a - b).abs());
+            e.1 = e.1.max(b.abs());
+        }
+    }
+    for (k, (d, m)) in &blocks {
+        eprintln!("  {k:10} max |diff| {d:.3e}  max |w| {m:.3e}");
+    }
+    let (num, den) = blocks
+        .values()
+        .fold((0.0f64, 0.0f64), |(a, b), (d, m)| (a.max(*d), b.max(*m)));
+    let (dy, my) = blocks["y"];
+    Outcome {
+        rel_err: num / den,
+        rel_err_y: dy / my,
+        residual_first: reports
+            .iter()
+            .map(|r| r.consensus_residual[0])
+            .fold(0.0, f64::max),
+        residual_last: reports
+            .iter()
+            .map(|r| *r.consensus_residual.last().unwrap())
+            .fold(0.0, f64::max),
+        fallbacks: reports.iter().map(|r| r.qp_fallbacks).sum(),
+    }
+}
+
+/// Three satellites, N = T = 10: the small test problem.
+#[test]
+fn admm_matches_centralized_small_problem_works() {
+    let o = compare(&scenario(3, 10, 2, 300));
+    eprintln!(
+        "small: rel err {:e}, residual {:e} -> {:e}, fallbacks {}",
+        o.rel_err, o.residual_first, o.residual_last, o.fallbacks
+    );
+    assert_eq!(o.fallbacks, 0);
+    assert!(
+        o.residual_last < 1e-3 * o.residual_first,
+        "consensus residual did not decrease enough"
+    );
+    assert!(
+        o.rel_err < 1e-6,
+        "decentralized vs centralized: {:e}",
+        o.rel_err
+    );
+}
+
+/// The paper's five satellites at t = 0 with the paper's sampling time and N = T = 47,
+/// one outer iteration, K = 200.
+///
+/// Observed: cooperation outputs agree to 6e-6 relative (5e-5 rad on 7.9 rad), the
+/// consensus residual falls from 0.17 to ~1e-7. The thrust is bang-bang almost everywhere,
+/// which makes the local QPs LP-like in u with near-zero curvature (the 1e-8 shift of the
+/// convexification): their solutions are determined only loosely in the radial states
+/// (3e-4 Mm of 6e-3) and in where the thrust switches, and ADMM stagnates at the accuracy
+/// of the interior-point solves. The well-determined quantity, the cooperation output the
+/// agents agree on, is held to 2e-5 relative; the small problem above holds every variable
+/// to 1e-6.
+#[test]
+fn admm_matches_centralized_satellites_t0_works() {
+    let o = compare(&scenario(5, 47, 1, 200));
+    eprintln!(
+        "satellites N=T=47: rel err {:e} (outputs {:e}), residual {:e} -> {:e}, fallbacks {}",
+        o.rel_err, o.rel_err_y, o.residual_first, o.residual_last, o.fallbacks
+    );
+    assert_eq!(o.fallbacks, 0);
+    assert!(
+        o.residual_last < 1e-3 * o.residual_first,
+        "consensus residual did not decrease enough"
+    );
+    assert!(
+        o.rel_err_y < 2e-5,
+        "decentralized vs centralized outputs: {:e}",
+        o.rel_err_y
+    );
+}

@@ -1,0 +1,16 @@
+//! The wire contract of dyncoop: what processes say to each other and how a run is described.
+//!
+//! - [`scenario`]: the scenario file schema (`deny_unknown_fields`) and its validation pass.
+//! - [`messages`]: the messages exchanged between launcher, plant and agents, with a header.
+//!
+//! No solver code lives here, so every process can depend on it cheaply.
+#![deny(missing_docs)]
+
+pub mod messages;
+pub mod scenario;
+
+pub use messages::*;
+pub use scenario::{Scenario, ScenarioError};
+
+/// Identifier of an agent (vehicle), starting from 1 as in the paper.
+pub type AgentId = u32;

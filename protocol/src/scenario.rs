@@ -1,0 +1,542 @@
+//! Scenario files: what a run computes. Parsed with `deny_unknown_fields`, then checked by
+//! [`Scenario::validate`], whose errors name the offending field. All quantities are SI.
+
+use crate::AgentId;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+use std::path::Path;
+
+/// A bad scenario: which file, which field, what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        /// Path of the scenario file.
+        file: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// Not valid TOML, or a field of the wrong type, unknown or missing.
+    #[error("{file}: {message}")]
+    Parse {
+        /// Path of the scenario file.
+        file: String,
+        /// The parser's message (names the field and line).
+        message: String,
+    },
+    /// Parsed, but a value is not acceptable.
+    #[error("{file}: field `{field}`: {message}")]
+    Invalid {
+        /// Path of the scenario file.
+        file: String,
+        /// Dotted path of the field, e.g. `mpc.horizon` or `agents[2].x0`.
+        field: String,
+        /// What is wrong with it.
+        message: String,
+    },
+}
+
+/// One-step integration scheme (mirrors `dyncoop_dynamics::Integrator`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum IntegratorKind {
+    /// Classic fourth-order Runge–Kutta.
+    #[default]
+    Rk4,
+    /// Forward Euler.
+    Euler,
+}
+
+/// A complete scenario.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Name used for the run folder.
+    pub name: String,
+    /// Number of closed-loop MPC steps.
+    pub steps: u32,
+    /// Sampling period `h`, s.
+    pub sampling_time: f64,
+    /// The vehicle model the agents predict with.
+    pub model: ModelSpec,
+    /// The true plant's integrator.
+    #[serde(default)]
+    pub plant: PlantSpec,
+    /// Horizon, period and the d-SQP/ADMM iteration scheme.
+    pub mpc: MpcSpec,
+    /// Stage-cost and change-penalty weights.
+    pub cost: CostSpec,
+    /// State and input bounds.
+    pub constraints: ConstraintSpec,
+    /// The cooperative task.
+    pub task: TaskSpec,
+    /// The vehicles.
+    pub agents: Vec<AgentSpec>,
+    /// Undirected communication graph, as pairs of agent ids.
+    pub edges: Vec<[AgentId; 2]>,
+    /// Scripted events.
+    #[serde(default)]
+    pub events: Vec<EventSpec>,
+    /// Process runtime settings.
+    #[serde(default)]
+    pub runtime: RuntimeSpec,
+}
+
+/// Vehicle model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ModelSpec {
+    /// Planar satellite in polar coordinates, state `[r, θ, v_r, ω]`, input `[F_r, F_θ]`.
+    Satellite {
+        /// Gravitational parameter μ, m³/s².
+        mu: f64,
+        /// Mass, kg.
+        mass: f64,
+        /// Prediction integrator.
+        #[serde(default)]
+        integrator: IntegratorKind,
+        /// Integrator sub-steps per sampling period in the prediction model.
+        #[serde(default = "one")]
+        substeps: u32,
+    },
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// The true plant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSpec {
+    /// Integrator of the true dynamics.
+    #[serde(default)]
+    pub integrator: IntegratorKind,
+    /// Sub-steps per sampling period; more than the model's makes the plant finer.
+    #[serde(default = "default_plant_substeps")]
+    pub substeps: u32,
+}
+
+fn default_plant_substeps() -> u32 {
+    10
+}
+
+impl Default for PlantSpec {
+    fn default() -> Self {
+        Self {
+            integrator: IntegratorKind::Rk4,
+            substeps: default_plant_substeps(),
+        }
+    }
+}
+
+/// Horizon and iteration scheme.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MpcSpec {
+    /// Prediction horizon `N`, steps.
+    pub horizon: u32,
+    /// Period `T` of the artificial reference, steps.
+    pub period: u32,
+    /// Outer (SQP) iterations `L` per step.
+    pub sqp_iterations: u32,
+    /// Inner (ADMM) iterations `K` per outer iteration.
+    pub admm_iterations: u32,
+    /// ADMM penalty `ρ` (in the solver's internal units).
+    pub admm_penalty: f64,
+}
+
+/// Weights, SI units (the solver rescales them to its internal units).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CostSpec {
+    /// Diagonal of `Q` on `x − x_T`, per squared state unit.
+    pub state_weights: Vec<f64>,
+    /// Diagonal of `R` on `u − u_T`, per squared input unit.
+    pub input_weights: Vec<f64>,
+    /// `δ` of the change penalty `δ Σ_τ ‖y_T(τ) − y_T^pr(τ)‖²`, per squared output unit.
+    pub change_weight: f64,
+}
+
+/// Bounds on predicted states and inputs, SI; `inf`/`-inf` for none.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConstraintSpec {
+    /// Lower state bounds.
+    pub state_min: Vec<f64>,
+    /// Upper state bounds.
+    pub state_max: Vec<f64>,
+    /// Lower input bounds.
+    pub input_min: Vec<f64>,
+    /// Upper input bounds.
+    pub input_max: Vec<f64>,
+}
+
+/// Cooperative task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum TaskSpec {
+    /// Satellite constellation: neighbours `i < j` keep `θ_j − θ_i = spacing`.
+    /// The reference is the zero-thrust circular orbit of period `T·h`.
+    Constellation {
+        /// Desired angular spacing between graph neighbours, degrees.
+        spacing_deg: f64,
+        /// Weight of `W_i = weight · |N_i| Σ_j Σ_τ Δθ_ij(τ)²` (the paper's ½).
+        #[serde(default = "half")]
+        weight: f64,
+    },
+}
+
+fn half() -> f64 {
+    0.5
+}
+
+/// One vehicle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSpec {
+    /// Agent id (≥ 1, unique).
+    pub id: AgentId,
+    /// Initial state, SI.
+    pub x0: Vec<f64>,
+}
+
+/// A scripted event at a step boundary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EventSpec {
+    /// The step from which the event is in effect.
+    pub step: u32,
+    /// Agents leaving the system (e.g. deorbited).
+    pub remove: Vec<AgentId>,
+}
+
+/// Process runtime.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeSpec {
+    /// Longest a process waits for a peer's message before declaring it gone, s.
+    #[serde(default = "default_deadline")]
+    pub deadline_s: f64,
+}
+
+fn default_deadline() -> f64 {
+    30.0
+}
+
+impl Default for RuntimeSpec {
+    fn default() -> Self {
+        Self {
+            deadline_s: default_deadline(),
+        }
+    }
+}
+
+impl ModelSpec {
+    /// Number of states.
+    pub fn nx(&self) -> usize {
+        match self {
+            ModelSpec::Satellite { .. } => 4,
+        }
+    }
+    /// Number of inputs.
+    pub fn nu(&self) -> usize {
+        match self {
+            ModelSpec::Satellite { .. } => 2,
+        }
+    }
+}
+
+impl Scenario {
+    /// Read, parse and validate a scenario file.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
+            file: file.clone(),
+            source,
+        })?;
+        Self::parse(&text, &file)
+    }
+
+    /// Parse and validate scenario text; `file` is used in error messages.
+    pub fn parse(text: &str, file: &str) -> Result<Self, ScenarioError> {
+        let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            file: file.to_string(),
+            message: e.to_string(),
+        })?;
+        s.validate(file)?;
+        Ok(s)
+    }
+
+    /// Serialize (for the run folder's resolved copy).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("scenario serializes")
+    }
+
+    /// Check values the types cannot: dimensions, ranges, graph consistency.
+    pub fn validate(&self, file: &str) -> Result<(), ScenarioError> {
+        let bad = |field: &str, message: String| ScenarioError::Invalid {
+            file: file.to_string(),
+            field: field.to_string(),
+            message,
+        };
+        let (nx, nu) = (self.model.nx(), self.model.nu());
+        if self.name.trim().is_empty() || self.name.contains(['/', '\\']) {
+            return Err(bad(
+                "name",
+                format!(
+                    "{:?} must be non-empty and contain no path separator",
+                    self.name
+                ),
+            ));
+        }
+        if self.steps == 0 {
+            return Err(bad("steps", "must be at least 1".into()));
+        }
+        positive(self.sampling_time, "sampling_time", &bad)?;
+        match &self.model {
+            ModelSpec::Satellite {
+                mu, mass, substeps, ..
+            } => {
+                positive(*mu, "model.mu", &bad)?;
+                positive(*mass, "model.mass", &bad)?;
+                if *substeps == 0 {
+                    return Err(bad("model.substeps", "must be at least 1".into()));
+                }
+            }
+        }
+        if self.plant.substeps == 0 {
+            return Err(bad("plant.substeps", "must be at least 1".into()));
+        }
+        let m = &self.mpc;
+        if m.horizon == 0 {
+            return Err(bad("mpc.horizon", "must be at least 1".into()));
+        }
+        if m.period == 0 {
+            return Err(bad("mpc.period", "must be at least 1".into()));
+        }
+        if m.sqp_iterations == 0 {
+            return Err(bad("mpc.sqp_iterations", "must be at least 1".into()));
+        }
+        if m.admm_iterations == 0 {
+            return Err(bad("mpc.admm_iterations", "must be at least 1".into()));
+        }
+        positive(m.admm_penalty, "mpc.admm_penalty", &bad)?;
+        dim(&self.cost.state_weights, nx, "cost.state_weights", &bad)?;
+        dim(&self.cost.input_weights, nu, "cost.input_weights", &bad)?;
+        for (k, w) in self
+            .cost
+            .state_weights
+            .iter()
+            .chain(&self.cost.input_weights)
+            .enumerate()
+        {
+            if !(w.is_finite() && *w >= 0.0) {
+                let field = if k < nx {
+                    "cost.state_weights"
+                } else {
+                    "cost.input_weights"
+                };
+                return Err(bad(
+                    field,
+                    format!("weights must be finite and ≥ 0, got {w}"),
+                ));
+            }
+        }
+        if !(self.cost.change_weight.is_finite() && self.cost.change_weight >= 0.0) {
+            return Err(bad(
+                "cost.change_weight",
+                format!("must be finite and ≥ 0, got {}", self.cost.change_weight),
+            ));
+        }
+        let c = &self.constraints;
+        dim(&c.state_min, nx, "constraints.state_min", &bad)?;
+        dim(&c.state_max, nx, "constraints.state_max", &bad)?;
+        dim(&c.input_min, nu, "constraints.input_min", &bad)?;
+        dim(&c.input_max, nu, "constraints.input_max", &bad)?;
+        for (lo, hi, name) in [
+            (&c.state_min, &c.state_max, "constraints.state_max"),
+            (&c.input_min, &c.input_max, "constraints.input_max"),
+        ] {
+            for k in 0..lo.len() {
+                if lo[k].is_nan() || hi[k].is_nan() || lo[k] > hi[k] {
+                    return Err(bad(
+                        name,
+                        format!("entry {k}: bound interval [{}, {}] is empty", lo[k], hi[k]),
+                    ));
+                }
+            }
+        }
+        match &self.task {
+            TaskSpec::Constellation {
+                spacing_deg,
+                weight,
+            } => {
+                if !spacing_deg.is_finite() {
+                    return Err(bad("task.spacing_deg", "must be finite".into()));
+                }
+                if !(weight.is_finite() && *weight >= 0.0) {
+                    return Err(bad(
+                        "task.weight",
+                        format!("must be finite and ≥ 0, got {weight}"),
+                    ));
+                }
+                if m.period > m.horizon {
+                    return Err(bad("mpc.period", format!("T = {} exceeds the horizon N = {}: the terminal equality cannot reach the whole periodic reference", m.period, m.horizon)));
+                }
+            }
+        }
+        if self.agents.is_empty() {
+            return Err(bad("agents", "at least one agent is needed".into()));
+        }
+        let mut ids = BTreeSet::new();
+        for (k, a) in self.agents.iter().enumerate() {
+            if a.id == 0 {
+                return Err(bad(
+                    &format!("agents[{k}].id"),
+                    "ids start at 1 (0 is the launcher's)".into(),
+                ));
+            }
+            if !ids.insert(a.id) {
+                return Err(bad(
+                    &format!("agents[{k}].id"),
+                    format!("duplicate agent id {}", a.id),
+                ));
+            }
+            dim(&a.x0, nx, &format!("agents[{k}].x0"), &bad)?;
+            if a.x0.iter().any(|v| !v.is_finite()) {
+                return Err(bad(&format!("agents[{k}].x0"), "must be finite".into()));
+            }
+            for i in 0..nx {
+                if a.x0[i] < c.state_min[i] || a.x0[i] > c.state_max[i] {
+                    return Err(bad(
+                        &format!("agents[{k}].x0"),
+                        format!(
+                            "entry {i} = {} outside [{}, {}] of constraints",
+                            a.x0[i], c.state_min[i], c.state_max[i]
+                        ),
+                    ));
+                }
+            }
+        }
+        let mut seen = BTreeSet::new();
+        for (k, e) in self.edges.iter().enumerate() {
+            for end in e {
+                if !ids.contains(end) {
+                    return Err(bad(&format!("edges[{k}]"), format!("unknown agent {end}")));
+                }
+            }
+            if e[0] == e[1] {
+                return Err(bad(
+                    &format!("edges[{k}]"),
+                    format!("self-loop at agent {}", e[0]),
+                ));
+            }
+            if !seen.insert((e[0].min(e[1]), e[0].max(e[1]))) {
+                return Err(bad(
+                    &format!("edges[{k}]"),
+                    format!("duplicate edge {}-{}", e[0], e[1]),
+                ));
+            }
+        }
+        let mut last = 0;
+        let mut removed = BTreeSet::new();
+        for (k, ev) in self.events.iter().enumerate() {
+            if ev.step == 0 || ev.step >= self.steps {
+                return Err(bad(
+                    &format!("events[{k}].step"),
+                    format!("{} is not inside the run (1..{})", ev.step, self.steps),
+                ));
+            }
+            if ev.step < last {
+                return Err(bad(
+                    &format!("events[{k}].step"),
+                    "events must be in step order".into(),
+                ));
+            }
+            last = ev.step;
+            if ev.remove.is_empty() {
+                return Err(bad(&format!("events[{k}].remove"), "names no agent".into()));
+            }
+            for a in &ev.remove {
+                if !ids.contains(a) {
+                    return Err(bad(
+                        &format!("events[{k}].remove"),
+                        format!("unknown agent {a}"),
+                    ));
+                }
+                if !removed.insert(*a) {
+                    return Err(bad(
+                        &format!("events[{k}].remove"),
+                        format!("agent {a} is already removed"),
+                    ));
+                }
+            }
+        }
+        if removed.len() == ids.len() {
+            return Err(bad("events", "the events remove every agent".into()));
+        }
+        positive(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
+        Ok(())
+    }
+
+    /// Agent ids in file order.
+    pub fn agent_ids(&self) -> Vec<AgentId> {
+        self.agents.iter().map(|a| a.id).collect()
+    }
+
+    /// The graph among `alive` agents. Removing an agent from a chain reconnects its two
+    /// chain neighbours (the paper's deorbit: 1-2-3-4-5 becomes 1-3-5); in general an edge
+    /// `(a, b)` is present when `a` and `b` are alive and connected in the original graph by a
+    /// path whose inner vertices are all removed.
+    pub fn topology(&self, alive: &BTreeSet<AgentId>) -> Vec<(AgentId, Vec<AgentId>)> {
+        let mut out = Vec::new();
+        for &a in alive {
+            // Breadth-first search from `a` through removed vertices only.
+            let mut nbrs = BTreeSet::new();
+            let mut stack = vec![a];
+            let mut visited = BTreeSet::from([a]);
+            while let Some(v) = stack.pop() {
+                for e in &self.edges {
+                    let w = if e[0] == v {
+                        e[1]
+                    } else if e[1] == v {
+                        e[0]
+                    } else {
+                        continue;
+                    };
+                    if !visited.insert(w) {
+                        continue;
+                    }
+                    if alive.contains(&w) {
+                        nbrs.insert(w);
+                    } else {
+                        stack.push(w);
+                    }
+                }
+            }
+            out.push((a, nbrs.into_iter().collect()));
+        }
+        out
+    }
+}
+
+fn positive<E>(v: f64, field: &str, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(bad(field, format!("must be a positive number, got {v}")))
+    }
+}
+
+fn dim<E>(v: &[f64], n: usize, field: &str, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+    if v.len() == n {
+        Ok(())
+    } else {
+        Err(bad(
+            field,
+            format!("has {} entries, the model needs {n}", v.len()),
+        ))
+    }
+}
