@@ -9,6 +9,8 @@
 //! - [`oracle`]: the centralized SQP of the same problem, for checks;
 //! - [`setup`]: scenario → solver pieces.
 #![deny(missing_docs)]
+// Index loops mirror the stage-wise math of the problem; iterator chains would hide it.
+#![allow(clippy::needless_range_loop)]
 
 pub mod convexify;
 pub mod nlp;

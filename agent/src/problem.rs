@@ -365,7 +365,7 @@ where
             }
         }
         x = model.step(&x, &u0);
-        if k + 1 <= spec.horizon {
+        if k < spec.horizon {
             put(&mut w, layout.x(k + 1), x.as_slice());
         }
     }

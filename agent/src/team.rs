@@ -24,6 +24,26 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         }
     }
 
+    /// Ids of the agents in the team, ascending.
+    pub fn ids(&self) -> Vec<dyncoop_protocol::AgentId> {
+        self.solvers.iter().map(|s| s.id()).collect()
+    }
+
+    /// Remove agents at a step boundary and announce the new topology (epoch) to the rest.
+    pub fn remove(
+        &mut self,
+        gone: &[dyncoop_protocol::AgentId],
+        epoch: u32,
+        topology: &[(dyncoop_protocol::AgentId, Vec<dyncoop_protocol::AgentId>)],
+        deadline: Duration,
+    ) {
+        self.solvers.retain(|s| !gone.contains(&s.id()));
+        for s in &mut self.solvers {
+            s.set_topology(epoch, topology);
+        }
+        self.transports = InProcess::network(&self.ids(), deadline);
+    }
+
     /// Solve step `t` with one measurement per agent (internal units, same order).
     pub fn step(
         &mut self,

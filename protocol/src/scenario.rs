@@ -383,7 +383,7 @@ impl Scenario {
                     ));
                 }
                 if m.period > m.horizon {
-                    return Err(bad("mpc.period", format!("T = {} exceeds the horizon N = {}: the terminal equality cannot reach the whole periodic reference", m.period, m.horizon)));
+                    return Err(bad("mpc.period", format!("T = {} exceeds the horizon N = {}: the constellation needs N ≥ T so that the prediction tracks every point of the periodic reference", m.period, m.horizon)));
                 }
             }
         }

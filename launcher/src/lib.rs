@@ -1,0 +1,200 @@
+//! The dyncoop launcher: validates a scenario, runs it, and records the results in a run
+//! folder. `main.rs` is argument parsing over [`run_in_process`].
+#![deny(missing_docs)]
+
+pub mod summary;
+
+use anyhow::Context;
+use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_agent::solver::AgentSolver;
+use dyncoop_agent::team::Team;
+use dyncoop_dynamics::{Dynamics, Satellite};
+use dyncoop_plant_sim::{Plant, TrajectoryWriter};
+use dyncoop_protocol::{AgentId, Scenario};
+use nalgebra::SVector;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use summary::{CostParts, EventRecord, StepRecord, Summary};
+
+/// Options of one run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Run only this many steps (default: the scenario's).
+    pub steps: Option<u32>,
+    /// Run folder (default: `runs/<scenario>-<UTC time>`).
+    pub out: Option<PathBuf>,
+    /// Print a progress line per step to stderr.
+    pub progress: bool,
+}
+
+/// The default run folder for a scenario: `runs/<name>-<YYYYmmdd-HHMMSS>` (UTC).
+pub fn default_run_dir(s: &Scenario) -> PathBuf {
+    let now = chrono::Utc::now().format("%Y%m%d-%H%M%S");
+    PathBuf::from("runs").join(format!("{}-{now}", s.name))
+}
+
+/// Run a scenario with all agents as threads of this process and the plant in its main
+/// thread. Writes `scenario.toml`, `trajectories.csv` (step by step) and `summary.json`
+/// into the run folder, and returns the summary and the folder.
+pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summary, PathBuf)> {
+    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("creating run folder {}", dir.display()))?;
+    std::fs::write(dir.join("scenario.toml"), s.to_toml())
+        .context("writing the resolved scenario")?;
+    let steps = opts.steps.unwrap_or(s.steps).min(s.steps);
+    let mut summary = Summary {
+        scenario: s.name.clone(),
+        mode: "in-process".into(),
+        steps_requested: steps,
+        steps_done: 0,
+        wall_time_s: 0.0,
+        qp_fallbacks: 0,
+        error: None,
+        events: Vec::new(),
+        per_step: Vec::new(),
+    };
+    let started = Instant::now();
+    let result = closed_loop(s, steps, &dir, opts, &mut summary);
+    summary.wall_time_s = started.elapsed().as_secs_f64();
+    if let Err(e) = &result {
+        summary.error = Some(format!("{e:#}"));
+    }
+    // The summary is written whatever happened: what was recorded is never lost.
+    let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
+    std::fs::write(dir.join("summary.json"), json).context("writing summary.json")?;
+    result.map(|()| (summary, dir))
+}
+
+fn closed_loop(
+    s: &Scenario,
+    steps: u32,
+    dir: &Path,
+    opts: &RunOptions,
+    summary: &mut Summary,
+) -> anyhow::Result<()> {
+    let setup = SatelliteSetup::from_scenario(s);
+    let deadline = Duration::from_secs_f64(s.runtime.deadline_s);
+    let mut alive: BTreeSet<AgentId> = s.agent_ids().into_iter().collect();
+    let topo = s.topology(&alive);
+    let run_id = 0;
+    let solvers: Vec<AgentSolver<Satellite, 4, 2>> = s
+        .agents
+        .iter()
+        .map(|a| {
+            AgentSolver::new(
+                a.id,
+                run_id,
+                setup.model,
+                setup.spec.clone(),
+                Arc::new(setup.coop),
+                setup.settings,
+                &topo,
+            )
+        })
+        .collect();
+    let mut team = Team::new(solvers, deadline);
+    let mut plant = Plant::new(
+        setup.plant.model,
+        setup.plant.h,
+        setup.plant.integrator,
+        setup.plant.substeps,
+        s.agents
+            .iter()
+            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
+    );
+    let mut csv = TrajectoryWriter::create(
+        &dir.join("trajectories.csv"),
+        &Satellite::STATE_NAMES,
+        &Satellite::INPUT_NAMES,
+    )?;
+    let scaling = setup.model.scaling;
+    let (c, mut epoch) = (&s.constraints, 0u32);
+    for t in 0..steps {
+        let gone: Vec<AgentId> = s
+            .events
+            .iter()
+            .filter(|e| e.step == t)
+            .flat_map(|e| e.remove.iter().copied())
+            .collect();
+        if !gone.is_empty() {
+            epoch += 1;
+            for id in &gone {
+                alive.remove(id);
+                plant.remove(*id);
+            }
+            team.remove(&gone, epoch, &s.topology(&alive), deadline);
+            summary.events.push(EventRecord {
+                step: t,
+                kind: "remove".into(),
+                agents: gone.clone(),
+                epoch,
+            });
+            tracing::info!(step = t, agents = ?gone, epoch, "agents removed");
+        }
+        let states = plant.states().clone();
+        let x0: Vec<SVector<f64, 4>> = team
+            .ids()
+            .iter()
+            .map(|id| scaling.state_from_si(&states[id]))
+            .collect();
+        let t0 = Instant::now();
+        let reports = team.step(t, &x0).with_context(|| format!("step {t}"))?;
+        let wall = t0.elapsed().as_secs_f64();
+        let mut rows = BTreeMap::new();
+        let mut inputs = BTreeMap::new();
+        let mut rec = StepRecord {
+            step: t,
+            wall_time_s: wall,
+            cost: CostParts::default(),
+            qp_solves: 0,
+            qp_fallbacks: 0,
+            dropped_curvature: 0,
+            max_input_violation: 0.0,
+            max_state_violation: 0.0,
+            agents: team.ids(),
+        };
+        for (id, r) in team.ids().into_iter().zip(&reports) {
+            let u = scaling.input_to_si(&SVector::<f64, 2>::from_column_slice(&r.u0));
+            let x = states[&id];
+            for k in 0..2 {
+                rec.max_input_violation = rec
+                    .max_input_violation
+                    .max(c.input_min[k] - u[k])
+                    .max(u[k] - c.input_max[k]);
+            }
+            for k in 0..4 {
+                rec.max_state_violation = rec
+                    .max_state_violation
+                    .max(c.state_min[k] - x[k])
+                    .max(x[k] - c.state_max[k]);
+            }
+            rec.cost.tracking += r.cost[0];
+            rec.cost.cooperation += r.cost[1];
+            rec.cost.change += r.cost[2];
+            rec.qp_solves += r.qp_solves;
+            rec.qp_fallbacks += r.qp_fallbacks;
+            rec.dropped_curvature += r.dropped_curvature;
+            rows.insert(id, (x, u));
+            inputs.insert(id, u);
+        }
+        csv.write_step(t, &rows)?;
+        plant.step(t, &inputs)?;
+        summary.qp_fallbacks += rec.qp_fallbacks as u64;
+        if opts.progress {
+            let done = t + 1;
+            let mean =
+                (summary.per_step.iter().map(|r| r.wall_time_s).sum::<f64>() + wall) / done as f64;
+            let eta = mean * (steps - done) as f64;
+            eprintln!(
+                "step {done}/{steps}  {wall:.2} s  cooperation {:.6}  fallbacks {}  ETA {eta:.0} s",
+                rec.cost.cooperation, rec.qp_fallbacks
+            );
+        }
+        summary.per_step.push(rec);
+        summary.steps_done = t + 1;
+    }
+    Ok(())
+}

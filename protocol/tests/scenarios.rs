@@ -1,0 +1,74 @@
+//! Every scenario in `scenarios/` loads; every file in `scenarios/invalid/` is rejected with
+//! an error that names the field given in its `# expect-error:` line.
+
+use dyncoop_protocol::Scenario;
+use std::path::Path;
+
+fn dir(sub: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenarios")
+        .join(sub)
+}
+
+fn toml_files(d: &Path) -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn valid_scenarios_load_works() {
+    let files = toml_files(&dir(""));
+    assert!(files.len() >= 2);
+    for f in files {
+        let s = Scenario::load(&f).unwrap_or_else(|e| panic!("{e}"));
+        // The resolved form written into run folders reads back to the same scenario.
+        assert_eq!(
+            Scenario::parse(&s.to_toml(), "resolved").unwrap(),
+            s,
+            "{}",
+            f.display()
+        );
+    }
+}
+
+#[test]
+fn invalid_scenarios_name_the_field_works() {
+    let files = toml_files(&dir("invalid"));
+    assert!(files.len() >= 10, "at least ten invalid cases");
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        let expect = text
+            .lines()
+            .next()
+            .and_then(|l| l.strip_prefix("# expect-error: "))
+            .unwrap_or_else(|| panic!("{}: no expect-error line", f.display()))
+            .trim();
+        let err = Scenario::load(&f)
+            .expect_err(&format!("{} should be rejected", f.display()))
+            .to_string();
+        assert!(
+            err.contains(expect),
+            "{}: error {err:?} does not name {expect:?}",
+            f.display()
+        );
+        assert!(
+            err.contains(&f.display().to_string()),
+            "error names the file: {err}"
+        );
+    }
+}
+
+#[test]
+fn deorbit_reconnects_the_chain_works() {
+    let s = Scenario::load(&dir("satellites.toml")).unwrap();
+    let alive = [1, 3, 5].into_iter().collect();
+    assert_eq!(
+        s.topology(&alive),
+        vec![(1, vec![3]), (3, vec![1, 5]), (5, vec![3])]
+    );
+}
