@@ -80,35 +80,38 @@ pub trait QpBackend: Send {
 #[error("QP setup failed: {0}")]
 pub struct QpSetupError(pub String);
 
-/// Clarabel (interior point) backend with a small presolve.
-///
-/// Two transformations keep the QP the same while making it solvable for an interior-point
-/// method (Clarabel's own presolve would forbid `update_q`):
-/// - **Elimination.** Variables with `lb = ub` are substituted; then, repeatedly, an
-///   equality row with a single free variable fixes that variable, and a row with none is
-///   checked and dropped. The constellation's reference (r_T, v_T, u_T pinned) makes the
-///   radial rows of the reference dynamics two equations for one unknown ω_T(τ): linearly
-///   dependent rows, on which Clarabel stalls at its iteration limit. The multipliers of
-///   eliminated rows are recovered from stationarity of the variable they fixed.
-/// - **Column scaling** `x = D x̃` with `D_k` the half-width of a finite bound interval
-///   (capped at 1): thrusts bounded by ±2.4e-7 (internal units) next to angles of order one,
-///   with bound multipliers of order 1e6, otherwise stall it too.
-pub struct ClarabelQp {
-    settings: DefaultSettings<f64>,
-    solver: Option<DefaultSolver<f64>>,
-    pre: Presolved,
-    q: Vec<f64>,
-    q_reduced: Vec<f64>,
+/// Check dimensions and finiteness of QP data.
+pub(crate) fn validate(data: &QpData) -> Result<(), QpSetupError> {
+    let n = data.q.len();
+    let m_eq = data.b_eq.len();
+    if data.p_upper.rows != n || data.p_upper.cols != n {
+        return Err(QpSetupError(format!(
+            "P is {}x{}, q has {n} entries",
+            data.p_upper.rows, data.p_upper.cols
+        )));
+    }
+    if data.a_eq.rows != m_eq || data.a_eq.cols != n || data.lb.len() != n || data.ub.len() != n {
+        return Err(QpSetupError("constraint dimensions do not match".into()));
+    }
+    if data
+        .q
+        .iter()
+        .chain(&data.b_eq)
+        .chain(&data.p_upper.v)
+        .chain(&data.a_eq.v)
+        .any(|v| !v.is_finite())
+    {
+        return Err(QpSetupError("non-finite entry in P, q, A or b".into()));
+    }
+    Ok(())
 }
 
-/// The reduced problem's bookkeeping.
-#[derive(Default)]
-struct Presolved {
+/// A presolved QP: fixed variables and singleton rows eliminated (see [`ClarabelQp`]).
+#[derive(Default, Clone)]
+pub(crate) struct Presolved {
     m_eq: usize,
     /// Original index of each reduced variable.
-    free: Vec<usize>,
-    /// Scale of each reduced variable.
-    scale: Vec<f64>,
+    pub free: Vec<usize>,
     /// Values of eliminated variables (zero at free positions).
     x_fixed: Vec<f64>,
     /// `P x_fixed` (full length): the fixed variables' contribution to the free gradient.
@@ -122,7 +125,207 @@ struct Presolved {
     /// Full `P` (upper triangle) for multiplier recovery.
     p_upper: Triplets,
     /// Presolve proved the constraints inconsistent.
-    infeasible: bool,
+    pub infeasible: bool,
+}
+
+/// The reduced problem in the free variables (unscaled).
+pub(crate) struct Reduced {
+    pub p_upper: Triplets,
+    pub a: Triplets,
+    pub b: Vec<f64>,
+    pub lb: Vec<f64>,
+    pub ub: Vec<f64>,
+}
+
+impl Presolved {
+    /// Eliminate fixed variables, then repeatedly singleton rows (fixing their variable)
+    /// and empty rows (checked for consistency).
+    pub fn new(data: &QpData) -> Self {
+        let n = data.q.len();
+        let m_eq = data.b_eq.len();
+        let mut rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m_eq];
+        {
+            let mut t = Triplets::new(data.a_eq.cols, data.a_eq.rows);
+            for k in 0..data.a_eq.v.len() {
+                t.push_unchecked(data.a_eq.j[k], data.a_eq.i[k], data.a_eq.v[k]);
+            }
+            let csr = t.to_csc(); // columns of Aᵀ = rows of A, sorted and summed
+            for (r, row) in rows.iter_mut().enumerate() {
+                for p in csr.colptr[r]..csr.colptr[r + 1] {
+                    if csr.nzval[p] != 0.0 {
+                        row.push((csr.rowval[p], csr.nzval[p]));
+                    }
+                }
+            }
+        }
+        let mut fixed: Vec<bool> = (0..n).map(|k| data.lb[k] == data.ub[k]).collect();
+        let mut x_fixed: Vec<f64> = (0..n)
+            .map(|k| if fixed[k] { data.lb[k] } else { 0.0 })
+            .collect();
+        let mut alive = vec![true; m_eq];
+        let mut eliminated = Vec::new();
+        let mut infeasible = false;
+        loop {
+            let mut changed = false;
+            for r in 0..m_eq {
+                if !alive[r] {
+                    continue;
+                }
+                let mut free_entry = None;
+                let mut n_free = 0;
+                let mut rhs = data.b_eq[r];
+                let mut size = data.b_eq[r].abs();
+                for &(c, a) in &rows[r] {
+                    if fixed[c] {
+                        rhs -= a * x_fixed[c];
+                        size = size.max((a * x_fixed[c]).abs());
+                    } else {
+                        n_free += 1;
+                        free_entry = Some((c, a));
+                    }
+                }
+                let tol = 1e-9 * (1.0 + size);
+                match (n_free, free_entry) {
+                    (0, _) => {
+                        infeasible |= rhs.abs() > tol;
+                        alive[r] = false;
+                        changed = true;
+                    }
+                    (1, Some((c, a))) => {
+                        let v = rhs / a;
+                        let slack = tol / a.abs();
+                        infeasible |= v < data.lb[c] - slack || v > data.ub[c] + slack;
+                        fixed[c] = true;
+                        x_fixed[c] = v.clamp(data.lb[c], data.ub[c]);
+                        alive[r] = false;
+                        eliminated.push((r, c, a));
+                        changed = true;
+                    }
+                    _ => {}
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        let mut p_x_fixed = vec![0.0; n];
+        data.p_upper.sym_upper_mul_add(&x_fixed, &mut p_x_fixed);
+        Presolved {
+            m_eq,
+            free: (0..n).filter(|&k| !fixed[k]).collect(),
+            x_fixed,
+            p_x_fixed,
+            kept: (0..m_eq).filter(|&r| alive[r]).collect(),
+            eliminated,
+            rows,
+            p_upper: data.p_upper.clone(),
+            infeasible,
+        }
+    }
+
+    /// The reduced problem (unscaled).
+    pub fn reduced(&self, data: &QpData) -> Reduced {
+        let n = data.q.len();
+        let nr = self.free.len();
+        let mut pos = vec![usize::MAX; n];
+        for (k, &c) in self.free.iter().enumerate() {
+            pos[c] = k;
+        }
+        let mut a = Triplets::new(self.kept.len(), nr);
+        let mut b = Vec::with_capacity(self.kept.len());
+        for (row, &r) in self.kept.iter().enumerate() {
+            let mut rhs = data.b_eq[r];
+            for &(c, v) in &self.rows[r] {
+                if pos[c] == usize::MAX {
+                    rhs -= v * self.x_fixed[c];
+                } else {
+                    a.push(row, pos[c], v);
+                }
+            }
+            b.push(rhs);
+        }
+        let mut p = Triplets::new(nr, nr);
+        for k in 0..data.p_upper.v.len() {
+            let (i, j) = (pos[data.p_upper.i[k]], pos[data.p_upper.j[k]]);
+            if i != usize::MAX && j != usize::MAX {
+                p.push_sym_upper(i, j, data.p_upper.v[k]);
+            }
+        }
+        Reduced {
+            p_upper: p,
+            a,
+            b,
+            lb: self.free.iter().map(|&c| data.lb[c]).collect(),
+            ub: self.free.iter().map(|&c| data.ub[c]).collect(),
+        }
+    }
+
+    /// Linear term of the reduced problem for the full `q` (unscaled).
+    pub fn reduced_q(&self, q: &[f64], out: &mut Vec<f64>) {
+        out.clear();
+        out.extend(self.free.iter().map(|&k| q[k] + self.p_x_fixed[k]));
+    }
+
+    /// Full primal solution and equality multipliers from the reduced ones.
+    pub fn recover(&self, x_reduced: &[f64], y_kept: &[f64], q: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let mut x = self.x_fixed.clone();
+        for (k, &c) in self.free.iter().enumerate() {
+            x[c] = x_reduced[k];
+        }
+        let mut y = vec![0.0; self.m_eq];
+        for (row, &r) in self.kept.iter().enumerate() {
+            y[r] = y_kept[row];
+        }
+        // Stationarity residual g = Px + q + Aᵀy of the kept rows; an eliminated row's
+        // multiplier makes its variable's entry vanish. Later eliminations never touch
+        // earlier-fixed columns' rows, so reverse order resolves each in one pass.
+        let mut g = q.to_vec();
+        self.p_upper.sym_upper_mul_add(&x, &mut g);
+        for &r in &self.kept {
+            for &(c, v) in &self.rows[r] {
+                g[c] += v * y[r];
+            }
+        }
+        for &(r, c, a) in self.eliminated.iter().rev() {
+            y[r] = -g[c] / a;
+            for &(cc, v) in &self.rows[r] {
+                g[cc] += v * y[r];
+            }
+        }
+        (x, y)
+    }
+
+    /// The solution reported when presolve proved infeasibility.
+    pub fn infeasible_solution(&self) -> QpSolution {
+        QpSolution {
+            status: QpStatus::Infeasible,
+            x: self.x_fixed.clone(),
+            y_eq: vec![0.0; self.m_eq],
+            iterations: 0,
+        }
+    }
+}
+
+/// Clarabel (interior point) backend with a small presolve.
+///
+/// Two transformations keep the QP the same while making it solvable for an interior-point
+/// method (Clarabel's own presolve would forbid `update_q`):
+/// - **Elimination** ([`Presolved`]). Variables with `lb = ub` are substituted; then,
+///   repeatedly, an equality row with a single free variable fixes that variable, and a
+///   row with none is checked and dropped. The constellation's reference (r_T, v_T, u_T
+///   pinned) makes the radial rows of the reference dynamics two equations for one unknown
+///   ω_T(τ): linearly dependent rows, on which Clarabel stalls at its iteration limit. The
+///   multipliers of eliminated rows are recovered from stationarity of the variable they fixed.
+/// - **Column scaling** `x = D x̃` with `D_k` the half-width of a finite bound interval
+///   (capped at 1): thrusts bounded by ±2.4e-7 (internal units) next to angles of order one,
+///   with bound multipliers of order 1e6, otherwise stall it too.
+pub struct ClarabelQp {
+    settings: DefaultSettings<f64>,
+    solver: Option<DefaultSolver<f64>>,
+    pre: Presolved,
+    scale: Vec<f64>,
+    q: Vec<f64>,
+    q_reduced: Vec<f64>,
 }
 
 impl Default for ClarabelQp {
@@ -136,7 +339,13 @@ impl Default for ClarabelQp {
                 .tol_gap_abs(1e-9)
                 .tol_gap_rel(1e-9)
                 .tol_feas(1e-9)
-                .max_iter(400)
+                // Clarabel's default static regularization (1e-8) is large next to this
+                // problem's scales (thrust bounds 2.4e-7 in internal units): measured on 66
+                // recorded satellite QPs it costs 10× the iterations (111 vs 11 per QP) and
+                // leaves errors of 3e-4 against a tight solve; 1e-10 leaves 7e-11. At 1e-14 the
+                // factorization fails on some of them.
+                .static_regularization_constant(1e-10)
+                .max_iter(200)
                 .build()
                 .expect("static Clarabel settings are valid"),
         )
@@ -150,182 +359,53 @@ impl ClarabelQp {
             settings,
             solver: None,
             pre: Presolved::default(),
+            scale: Vec::new(),
             q: Vec::new(),
             q_reduced: Vec::new(),
         }
     }
 
     fn reduce_q(&mut self) {
-        let pre = &self.pre;
-        self.q_reduced.clear();
-        self.q_reduced.extend(
-            pre.free
-                .iter()
-                .zip(&pre.scale)
-                .map(|(&k, &d)| (self.q[k] + pre.p_x_fixed[k]) * d),
-        );
-    }
-}
-
-fn presolve(data: &QpData) -> Presolved {
-    let n = data.q.len();
-    let m_eq = data.b_eq.len();
-    let mut rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m_eq];
-    {
-        let csr = {
-            let mut t = Triplets::new(data.a_eq.cols, data.a_eq.rows);
-            for k in 0..data.a_eq.v.len() {
-                t.push_unchecked(data.a_eq.j[k], data.a_eq.i[k], data.a_eq.v[k]);
-            }
-            t.to_csc() // columns of Aᵀ = rows of A, sorted and summed
-        };
-        for (r, row) in rows.iter_mut().enumerate() {
-            for p in csr.colptr[r]..csr.colptr[r + 1] {
-                if csr.nzval[p] != 0.0 {
-                    row.push((csr.rowval[p], csr.nzval[p]));
-                }
-            }
+        self.pre.reduced_q(&self.q, &mut self.q_reduced);
+        for (q, d) in self.q_reduced.iter_mut().zip(&self.scale) {
+            *q *= d;
         }
-    }
-    let mut fixed: Vec<bool> = (0..n).map(|k| data.lb[k] == data.ub[k]).collect();
-    let mut x_fixed: Vec<f64> = (0..n)
-        .map(|k| if fixed[k] { data.lb[k] } else { 0.0 })
-        .collect();
-    let mut alive = vec![true; m_eq];
-    let mut eliminated = Vec::new();
-    let mut infeasible = false;
-    loop {
-        let mut changed = false;
-        for r in 0..m_eq {
-            if !alive[r] {
-                continue;
-            }
-            let mut free_entry = None;
-            let mut n_free = 0;
-            let mut rhs = data.b_eq[r];
-            let mut size = data.b_eq[r].abs();
-            for &(c, a) in &rows[r] {
-                if fixed[c] {
-                    rhs -= a * x_fixed[c];
-                    size = size.max((a * x_fixed[c]).abs());
-                } else {
-                    n_free += 1;
-                    free_entry = Some((c, a));
-                }
-            }
-            let tol = 1e-9 * (1.0 + size);
-            match (n_free, free_entry) {
-                (0, _) => {
-                    if rhs.abs() > tol {
-                        infeasible = true;
-                    }
-                    alive[r] = false;
-                    changed = true;
-                }
-                (1, Some((c, a))) => {
-                    let mut v = rhs / a;
-                    let slack = tol / a.abs();
-                    if v < data.lb[c] - slack || v > data.ub[c] + slack {
-                        infeasible = true;
-                    }
-                    v = v.clamp(data.lb[c], data.ub[c]);
-                    fixed[c] = true;
-                    x_fixed[c] = v;
-                    alive[r] = false;
-                    eliminated.push((r, c, a));
-                    changed = true;
-                }
-                _ => {}
-            }
-        }
-        if !changed {
-            break;
-        }
-    }
-    let free: Vec<usize> = (0..n).filter(|&k| !fixed[k]).collect();
-    let scale = free
-        .iter()
-        .map(|&k| {
-            let half = 0.5 * (data.ub[k] - data.lb[k]);
-            if half.is_finite() && half > 0.0 {
-                half.min(1.0)
-            } else {
-                1.0
-            }
-        })
-        .collect();
-    let mut p_x_fixed = vec![0.0; n];
-    data.p_upper.sym_upper_mul_add(&x_fixed, &mut p_x_fixed);
-    Presolved {
-        m_eq,
-        free,
-        scale,
-        x_fixed,
-        p_x_fixed,
-        kept: (0..m_eq).filter(|&r| alive[r]).collect(),
-        eliminated,
-        rows,
-        p_upper: data.p_upper.clone(),
-        infeasible,
     }
 }
 
 impl QpBackend for ClarabelQp {
     fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
-        let n = data.q.len();
-        let m_eq = data.b_eq.len();
-        if data.p_upper.rows != n || data.p_upper.cols != n {
-            return Err(QpSetupError(format!(
-                "P is {}x{}, q has {n} entries",
-                data.p_upper.rows, data.p_upper.cols
-            )));
-        }
-        if data.a_eq.rows != m_eq || data.a_eq.cols != n || data.lb.len() != n || data.ub.len() != n
-        {
-            return Err(QpSetupError("constraint dimensions do not match".into()));
-        }
-        if data
-            .q
-            .iter()
-            .chain(&data.b_eq)
-            .chain(&data.p_upper.v)
-            .chain(&data.a_eq.v)
-            .any(|v| !v.is_finite())
-        {
-            return Err(QpSetupError("non-finite entry in P, q, A or b".into()));
-        }
-        let pre = presolve(data);
+        validate(data)?;
+        let pre = Presolved::new(data);
+        let red = pre.reduced(data);
         let nr = pre.free.len();
-        let mut pos = vec![usize::MAX; n];
-        for (k, &c) in pre.free.iter().enumerate() {
-            pos[c] = k;
-        }
-        // Rows: kept equalities (zero cone) with the eliminated variables moved to the
-        // right-hand side, then finite bounds of free variables (non-negative cone).
-        let mut a = Triplets::new(0, nr);
-        let mut b = Vec::new();
-        for (row, &r) in pre.kept.iter().enumerate() {
-            let mut rhs = data.b_eq[r];
-            for &(c, v) in &pre.rows[r] {
-                if pos[c] == usize::MAX {
-                    rhs -= v * pre.x_fixed[c];
+        let d: Vec<f64> = (0..nr)
+            .map(|k| {
+                let half = 0.5 * (red.ub[k] - red.lb[k]);
+                if half.is_finite() && half > 0.0 {
+                    half.min(1.0)
                 } else {
-                    a.push_unchecked(row, pos[c], v * pre.scale[pos[c]]);
+                    1.0
                 }
-            }
-            b.push(rhs);
+            })
+            .collect();
+        // Rows: kept equalities (zero cone), then finite bounds (non-negative cone).
+        let mut a = Triplets::new(0, nr);
+        for k in 0..red.a.v.len() {
+            a.push_unchecked(red.a.i[k], red.a.j[k], red.a.v[k] * d[red.a.j[k]]);
         }
+        let mut b = red.b.clone();
         let zero_rows = b.len();
-        for (k, &c) in pre.free.iter().enumerate() {
-            if data.ub[c].is_finite() {
+        for k in 0..nr {
+            if red.ub[k].is_finite() {
                 a.push_unchecked(b.len(), k, 1.0);
-                b.push(data.ub[c] / pre.scale[k]);
+                b.push(red.ub[k] / d[k]);
             }
         }
-        for (k, &c) in pre.free.iter().enumerate() {
-            if data.lb[c].is_finite() {
+        for k in 0..nr {
+            if red.lb[k].is_finite() {
                 a.push_unchecked(b.len(), k, -1.0);
-                b.push(-data.lb[c] / pre.scale[k]);
+                b.push(-red.lb[k] / d[k]);
             }
         }
         a.rows = b.len();
@@ -336,20 +416,14 @@ impl QpBackend for ClarabelQp {
         if b.len() > zero_rows {
             cones.push(SupportedConeT::NonnegativeConeT(b.len() - zero_rows));
         }
-        let mut p = Triplets::new(nr, nr);
-        for k in 0..data.p_upper.v.len() {
-            let (i, j) = (data.p_upper.i[k], data.p_upper.j[k]);
-            if pos[i] != usize::MAX && pos[j] != usize::MAX {
-                p.push_sym_upper(
-                    pos[i],
-                    pos[j],
-                    data.p_upper.v[k] * pre.scale[pos[i]] * pre.scale[pos[j]],
-                );
-            }
+        let mut p = red.p_upper;
+        for k in 0..p.v.len() {
+            p.v[k] *= d[p.i[k]] * d[p.j[k]];
         }
         let p: CscMatrix<f64> = p.to_csc();
         let a: CscMatrix<f64> = a.to_csc();
         self.pre = pre;
+        self.scale = d;
         self.q = data.q.clone();
         self.reduce_q();
         let solver = DefaultSolver::new(&p, &self.q_reduced, &a, &b, &cones, self.settings.clone())
@@ -369,14 +443,8 @@ impl QpBackend for ClarabelQp {
     }
 
     fn solve(&mut self) -> QpSolution {
-        let pre = &self.pre;
-        if pre.infeasible {
-            return QpSolution {
-                status: QpStatus::Infeasible,
-                x: pre.x_fixed.clone(),
-                y_eq: vec![0.0; pre.m_eq],
-                iterations: 0,
-            };
+        if self.pre.infeasible {
+            return self.pre.infeasible_solution();
         }
         let solver = self.solver.as_mut().expect("solve before setup");
         solver.solve();
@@ -393,34 +461,13 @@ impl QpBackend for ClarabelQp {
             | SolverStatus::AlmostDualInfeasible => QpStatus::Infeasible,
             _ => QpStatus::NumericalError,
         };
-        let mut x = pre.x_fixed.clone();
-        for (k, &c) in pre.free.iter().enumerate() {
-            x[c] = s.x[k] * pre.scale[k];
-        }
-        let mut y = vec![0.0; pre.m_eq];
-        for (row, &r) in pre.kept.iter().enumerate() {
-            y[r] = s.z[row];
-        }
-        // Stationarity residual g = Px + q + Aᵀy of the kept rows; an eliminated row's
-        // multiplier makes its variable's entry vanish. Later eliminations never touch
-        // earlier-fixed columns' rows, so reverse order resolves each in one pass.
-        let mut g = self.q.clone();
-        pre.p_upper.sym_upper_mul_add(&x, &mut g);
-        for &r in &pre.kept {
-            for &(c, v) in &pre.rows[r] {
-                g[c] += v * y[r];
-            }
-        }
-        for &(r, c, a) in pre.eliminated.iter().rev() {
-            y[r] = -g[c] / a;
-            for &(cc, v) in &pre.rows[r] {
-                g[cc] += v * y[r];
-            }
-        }
+        let xr: Vec<f64> = s.x.iter().zip(&self.scale).map(|(x, d)| x * d).collect();
+        let nk = self.pre.kept.len();
+        let (x, y_eq) = self.pre.recover(&xr, &s.z[..nk], &self.q);
         QpSolution {
             status,
             x,
-            y_eq: y,
+            y_eq,
             iterations: s.iterations,
         }
     }

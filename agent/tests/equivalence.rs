@@ -177,31 +177,44 @@ fn admm_matches_centralized_small_problem_works() {
 }
 
 /// The paper's five satellites at t = 0 with the paper's sampling time and N = T = 47,
-/// one outer iteration, K = 200.
-///
-/// Observed: cooperation outputs agree to 6e-6 relative (5e-5 rad on 7.9 rad), the
-/// consensus residual falls from 0.17 to ~1e-7. The thrust is bang-bang almost everywhere,
-/// which makes the local QPs LP-like in u with near-zero curvature (the 1e-8 shift of the
-/// convexification): their solutions are determined only loosely in the radial states
-/// (3e-4 Mm of 6e-3) and in where the thrust switches, and ADMM stagnates at the accuracy
-/// of the interior-point solves. The well-determined quantity, the cooperation output the
-/// agents agree on, is held to 2e-5 relative; the small problem above holds every variable
-/// to 1e-6.
+/// one outer iteration, K = 200: every variable within 1e-6 of the centralized solve
+/// (relative to the largest entry, an angle of ~8 rad), the consensus residual down by
+/// nine orders of magnitude.
 #[test]
 fn admm_matches_centralized_satellites_t0_works() {
-    let o = compare(&scenario(5, 47, 1, 200));
+    check(&scenario(5, 47, 1, 200), "satellites N=T=47");
+}
+
+/// The paper's full problem (N = 141, T = 47) at t = 0, two outer iterations, K = 200.
+/// Observed: 3.9e-6 overall, 3e-7 on the outputs, residual 1e-12. ADMM has converged; the
+/// remaining difference is the interior-point accuracy (1e-9 gap) carried through the
+/// second linearization, so the bound is 1e-5 here.
+#[test]
+#[ignore = "long: five full-size agents, ~2000 QPs"]
+fn admm_matches_centralized_satellites_full_t0_works() {
+    let mut s = scenario(5, 47, 2, 200);
+    s.mpc.horizon = 141;
+    check_with(&s, "satellites N=141", 1e-5);
+}
+
+fn check(s: &Scenario, label: &str) {
+    check_with(s, label, 1e-6)
+}
+
+fn check_with(s: &Scenario, label: &str, tol: f64) {
+    let o = compare(s);
     eprintln!(
-        "satellites N=T=47: rel err {:e} (outputs {:e}), residual {:e} -> {:e}, fallbacks {}",
+        "{label}: rel err {:e} (outputs {:e}), residual {:e} -> {:e}, fallbacks {}",
         o.rel_err, o.rel_err_y, o.residual_first, o.residual_last, o.fallbacks
     );
     assert_eq!(o.fallbacks, 0);
     assert!(
-        o.residual_last < 1e-3 * o.residual_first,
+        o.residual_last < 1e-6 * o.residual_first,
         "consensus residual did not decrease enough"
     );
     assert!(
-        o.rel_err_y < 2e-5,
-        "decentralized vs centralized outputs: {:e}",
-        o.rel_err_y
+        o.rel_err < tol,
+        "decentralized vs centralized: {:e}",
+        o.rel_err
     );
 }
