@@ -8,7 +8,7 @@
 //! Every variable takes part in the consensus (unshared ones have `z̄ = w`), so the ρ-term
 //! is a proximal term on them, as in the authors' scheme.
 
-use crate::convexify::Convexifier;
+use crate::convexify::{Convexifier, ConvexifyInfo};
 use crate::nlp::Nlp;
 use crate::problem::{
     build_nlp, shift_output, warm_start_initial, warm_start_shifted, CooperationObjective, Layout,
@@ -292,25 +292,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             .unwrap_or_else(|| vec![self.id]);
         let mut q = vec![0.0; n];
         for l in 0..self.settings.sqp_iterations {
-            let lin = nlp.linearize(&w, &self.lambda);
-            let (mut p, info) = self.convexifier.convexify(
-                n,
-                &lin.h_cost,
-                &lin.h_constraints,
-                lin.multipliers_zero,
-            );
+            let (data, info) = outer_qp(&nlp, &w, &self.lambda, &mut self.convexifier, rho);
             report.dropped_curvature += info.dropped_curvature as u32;
-            for k in 0..n {
-                p.push(k, k, rho);
-            }
-            let data = QpData {
-                p_upper: p,
-                q: lin.grad.clone(),
-                b_eq: lin.c.iter().map(|c| -c).collect(),
-                a_eq: lin.jac,
-                lb: (0..n).map(|k| nlp.lb[k] - w[k]).collect(),
-                ub: (0..n).map(|k| nlp.ub[k] - w[k]).collect(),
-            };
+            let grad = data.q.clone();
             let ready = match self.qp.setup(&data) {
                 Ok(()) => true,
                 Err(e) => {
@@ -324,7 +308,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 let mut ok = false;
                 if ready {
                     for i in 0..n {
-                        q[i] = lin.grad[i] + self.gamma[i] + rho * (w[i] - zbar[i]);
+                        q[i] = grad[i] + self.gamma[i] + rho * (w[i] - zbar[i]);
                     }
                     self.qp.update_q(&q);
                     let sol = self.qp.solve();
@@ -408,7 +392,11 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             w.copy_from_slice(&zbar);
         }
         report.cost = nlp.cost_parts(&w_local);
-        report.u0 = w_local[lay.u(0)..lay.u(0) + NU].to_vec();
+        // The QP holds the bounds to round-off (1e-16 N seen); the actuator cannot exceed
+        // them, so the applied input is clamped exactly.
+        report.u0 = (0..NU)
+            .map(|a| w_local[lay.u(0) + a].clamp(self.spec.u_lb[a], self.spec.u_ub[a]))
+            .collect();
         self.y_pr = Some(shift_output(&self.spec, &w_local[yt..yt + ylen]));
         self.prev = Some(w_local.clone());
         self.omit_change_once = false;
@@ -416,6 +404,35 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         report.wall_time = started.elapsed().as_secs_f64();
         Ok(report)
     }
+}
+
+/// The QP of one outer iteration at `w` with multipliers `lambda`, in the step `d = z − w`:
+/// `min ½dᵀ(H+ρI)d + ∇fᵀd  s.t.  J d = −c,  lb − w ≤ d ≤ ub − w`, with `H` convexified.
+/// The ADMM terms enter through the linear term only, so this is set up once per outer
+/// iteration. Returns the data (its `q` is the bare gradient) and what convexification did.
+pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
+    nlp: &Nlp<M, NX, NU>,
+    w: &[f64],
+    lambda: &[f64],
+    convexifier: &mut Convexifier,
+    rho: f64,
+) -> (QpData, ConvexifyInfo) {
+    let n = nlp.n;
+    let lin = nlp.linearize(w, lambda);
+    let (mut p, info) =
+        convexifier.convexify(n, &lin.h_cost, &lin.h_constraints, lin.multipliers_zero);
+    for k in 0..n {
+        p.push(k, k, rho);
+    }
+    let data = QpData {
+        p_upper: p,
+        q: lin.grad,
+        b_eq: lin.c.iter().map(|c| -c).collect(),
+        a_eq: lin.jac,
+        lb: (0..n).map(|k| nlp.lb[k] - w[k]).collect(),
+        ub: (0..n).map(|k| nlp.ub[k] - w[k]).collect(),
+    };
+    (data, info)
 }
 
 fn check_len(from: AgentId, what: &str, got: usize, want: usize) -> Result<(), TransportError> {

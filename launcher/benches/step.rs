@@ -1,1 +1,129 @@
-fn main() {}
+//! Benchmarks of the solver core on the paper's constellation:
+//! - `local_qp/*`: one agent's QP (agent 3, two neighbours) at t = 0 — Clarabel setup plus
+//!   solve (once per outer iteration), and `update_q` plus solve (every ADMM iteration);
+//! - `mpc_step/*`: one closed-loop step of all five agents in-process (threads), for the
+//!   short (N = T = 47) and the paper's (N = 141) horizon.
+//!
+//! `cargo bench -p dyncoop-launcher`; the full step takes ~10 s a sample, so it runs ten.
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use dyncoop_agent::convexify::Convexifier;
+use dyncoop_agent::qp::{ClarabelQp, QpBackend};
+use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_agent::solver::{outer_qp, AgentSolver};
+use dyncoop_agent::team::Team;
+use dyncoop_dynamics::Satellite;
+use dyncoop_protocol::Scenario;
+use nalgebra::SVector;
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+
+fn scenario(name: &str) -> Scenario {
+    Scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../scenarios")
+            .join(name),
+    )
+    .unwrap()
+}
+
+fn team(s: &Scenario) -> (Team<Satellite, 4, 2>, Vec<SVector<f64, 4>>) {
+    let setup = SatelliteSetup::from_scenario(s);
+    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
+    let topo = s.topology(&alive);
+    let solvers = s
+        .agents
+        .iter()
+        .map(|a| {
+            AgentSolver::new(
+                a.id,
+                0,
+                setup.model,
+                setup.spec.clone(),
+                Arc::new(setup.coop),
+                setup.settings,
+                &topo,
+            )
+        })
+        .collect();
+    let x0 = s
+        .agents
+        .iter()
+        .map(|a| {
+            setup
+                .model
+                .scaling
+                .state_from_si(&SVector::from_column_slice(&a.x0))
+        })
+        .collect();
+    (Team::new(solvers, Duration::from_secs(300)), x0)
+}
+
+fn local_qp(c: &mut Criterion) {
+    let s = scenario("satellites.toml");
+    let (team, x0) = team(&s);
+    let agent = &team.solvers[2];
+    let x = x0[2];
+    let nlp = agent.nlp(&x);
+    let mut w = agent.candidate(&x);
+    // Copies at the neighbours' candidate outputs, as after the plan exchange.
+    for &(j, start) in &agent.layout().copies {
+        let o = &team.solvers[(j - 1) as usize];
+        let cand = o.candidate(&x0[(j - 1) as usize]);
+        let len = agent.layout().y_len();
+        w[start..start + len].copy_from_slice(&cand[o.layout().yt()..o.layout().yt() + len]);
+    }
+    let lambda = vec![0.0; nlp.m_eq()];
+    let (data, _) = outer_qp(
+        &nlp,
+        &w,
+        &lambda,
+        &mut Convexifier::default(),
+        s.mpc.admm_penalty,
+    );
+    let mut g = c.benchmark_group("local_qp");
+    g.bench_function("clarabel_setup_and_solve", |b| {
+        b.iter(|| {
+            let mut qp = ClarabelQp::default();
+            qp.setup(&data).unwrap();
+            qp.solve()
+        })
+    });
+    let mut qp = ClarabelQp::default();
+    qp.setup(&data).unwrap();
+    let mut q = data.q.clone();
+    let mut k = 0usize;
+    g.bench_function("clarabel_update_q_and_solve", |b| {
+        b.iter(|| {
+            // A different linear term each time, as ADMM's multipliers move.
+            k += 1;
+            for (i, v) in q.iter_mut().enumerate() {
+                *v = data.q[i] + 1e-3 * (((i + k) % 7) as f64 - 3.0);
+            }
+            qp.update_q(&q);
+            qp.solve()
+        })
+    });
+    g.finish();
+}
+
+fn mpc_step(c: &mut Criterion) {
+    let mut g = c.benchmark_group("mpc_step");
+    g.sample_size(10).measurement_time(Duration::from_secs(20));
+    for name in ["satellites_short.toml", "satellites.toml"] {
+        let s = scenario(name);
+        g.bench_function(format!("five_agents_in_process/{}", s.name), |b| {
+            b.iter_batched(
+                || team(&s),
+                |(mut t, x0)| t.step(0, &x0).unwrap(),
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, local_qp, mpc_step);
+criterion_main!(benches);

@@ -6,6 +6,7 @@
 //! No solver code lives here, so every process can depend on it cheaply.
 #![deny(missing_docs)]
 
+pub mod ipc;
 pub mod messages;
 pub mod scenario;
 

@@ -52,6 +52,61 @@ pub struct Plan {
     pub predicted_states: Vec<f64>,
 }
 
+/// Plant → agents: the true states at the start of a step (SI), of every live agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Measurement {
+    /// `(agent, state)` in ascending agent order.
+    pub states: Vec<(AgentId, Vec<f64>)>,
+}
+
+/// Per-step solver figures an agent reports with its actuation.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StepStats {
+    /// Tracking, cooperation and change cost at the agent's local solution.
+    pub cost: [f64; 3],
+    /// Local QP solves.
+    pub qp_solves: u32,
+    /// QPs that fell back to the candidate.
+    pub qp_fallbacks: u32,
+    /// Outer iterations whose constraint curvature was dropped.
+    pub dropped_curvature: u32,
+    /// Wall time of the agent's step, s.
+    pub wall_time: f64,
+}
+
+/// Agent → plant: the input to apply now (SI), with the plan it belongs to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Actuation {
+    /// Input `u_i(0)`, SI.
+    pub input: Vec<f64>,
+    /// Predicted states `x(1..N)` (solver units).
+    pub predicted_states: Vec<f64>,
+    /// Cooperation output `y_T` (solver units).
+    pub cooperation_output: Vec<f64>,
+    /// Solver figures of the step.
+    pub stats: StepStats,
+}
+
+/// Launcher → everyone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Control {
+    /// A new topology, in effect from `from_step` on (re-solving that step if it was under
+    /// way). `neighbours` lists every live agent with its neighbours; an agent not listed
+    /// has been removed and stops.
+    Topology {
+        /// New epoch.
+        epoch: u32,
+        /// First step of the new epoch.
+        from_step: u32,
+        /// Live agents and their neighbours, ascending.
+        neighbours: Vec<(AgentId, Vec<AgentId>)>,
+        /// Why: `"scripted"`, `"command"`, `"failure"`.
+        cause: String,
+    },
+    /// Stop after the current step.
+    Shutdown,
+}
+
 /// Payload of a message on the agents' data plane.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -61,6 +116,12 @@ pub enum Payload {
     Consensus(Consensus),
     /// See [`Plan`].
     Plan(Plan),
+    /// See [`Measurement`].
+    Measurement(Measurement),
+    /// See [`Actuation`].
+    Actuation(Actuation),
+    /// See [`Control`].
+    Control(Control),
 }
 
 /// The kind of a payload, as a key for matching messages to the wait that expects them.
@@ -72,6 +133,12 @@ pub enum Kind {
     Consensus,
     /// [`Payload::Plan`].
     Plan,
+    /// [`Payload::Measurement`].
+    Measurement,
+    /// [`Payload::Actuation`].
+    Actuation,
+    /// [`Payload::Control`].
+    Control,
 }
 
 /// A message: header and payload.
@@ -90,6 +157,9 @@ impl Payload {
             Payload::Proposal(_) => Kind::Proposal,
             Payload::Consensus(_) => Kind::Consensus,
             Payload::Plan(_) => Kind::Plan,
+            Payload::Measurement(_) => Kind::Measurement,
+            Payload::Actuation(_) => Kind::Actuation,
+            Payload::Control(_) => Kind::Control,
         }
     }
 }
@@ -123,5 +193,121 @@ impl Message {
             outer: h.outer,
             inner: h.inner,
         }
+    }
+}
+
+/// Largest encoded message accepted, bytes. The biggest real message (a plan of the full
+/// satellite problem) is ~5 KiB; anything near this limit is a corrupt or hostile peer.
+pub const MAX_MESSAGE_BYTES: usize = 16 << 20;
+const MAGIC: [u8; 2] = *b"DC";
+
+/// Why bytes are not a message.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DecodeError {
+    /// Longer than [`MAX_MESSAGE_BYTES`].
+    #[error("message of {0} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")]
+    TooLarge(usize),
+    /// Does not start with the protocol magic.
+    #[error("not a dyncoop message (bad magic)")]
+    BadMagic,
+    /// Sent by a peer speaking another protocol version.
+    #[error("protocol version {got}, this build speaks {PROTOCOL_VERSION}")]
+    Version {
+        /// The peer's version.
+        got: u16,
+    },
+    /// The body does not decode.
+    #[error("malformed message: {0}")]
+    Malformed(String),
+    /// Bytes left after the message.
+    #[error("{0} trailing bytes after the message")]
+    Trailing(usize),
+}
+
+fn config() -> impl bincode::config::Config {
+    bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
+}
+
+/// Encode a message: magic, version (little endian), then the bincode body.
+pub fn encode(msg: &Message) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+    out.extend(bincode::serde::encode_to_vec(msg, config()).expect("messages always encode"));
+    out
+}
+
+/// Decode bytes produced by [`encode`], rejecting oversize input, another version and
+/// trailing bytes.
+pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
+    if bytes.len() > MAX_MESSAGE_BYTES {
+        return Err(DecodeError::TooLarge(bytes.len()));
+    }
+    if bytes.len() < 4 || bytes[..2] != MAGIC {
+        return Err(DecodeError::BadMagic);
+    }
+    let got = u16::from_le_bytes([bytes[2], bytes[3]]);
+    if got != PROTOCOL_VERSION {
+        return Err(DecodeError::Version { got });
+    }
+    let (msg, used): (Message, usize) = bincode::serde::decode_from_slice(&bytes[4..], config())
+        .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+    if used != bytes.len() - 4 {
+        return Err(DecodeError::Trailing(bytes.len() - 4 - used));
+    }
+    if msg.header.version != PROTOCOL_VERSION {
+        return Err(DecodeError::Version {
+            got: msg.header.version,
+        });
+    }
+    Ok(msg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Message {
+        Message {
+            header: Header {
+                version: PROTOCOL_VERSION,
+                run: 7,
+                sender: 3,
+                epoch: 1,
+                step: 12,
+                outer: 2,
+                inner: 39,
+            },
+            payload: Payload::Proposal(Proposal {
+                to: 2,
+                values: vec![0.1, -2.5e-7, f64::MAX],
+            }),
+        }
+    }
+
+    #[test]
+    fn encode_decode_roundtrip_works() {
+        let m = sample();
+        assert_eq!(decode(&encode(&m)).unwrap(), m);
+    }
+
+    #[test]
+    fn decode_rejects_trailing_version_and_garbage_works() {
+        let mut b = encode(&sample());
+        b.push(0);
+        assert_eq!(decode(&b), Err(DecodeError::Trailing(1)));
+        let mut b = encode(&sample());
+        b[2] = 99;
+        assert!(matches!(decode(&b), Err(DecodeError::Version { got: 99 })));
+        assert_eq!(decode(b"xx"), Err(DecodeError::BadMagic));
+        let b = encode(&sample());
+        assert!(matches!(
+            decode(&b[..b.len() - 3]),
+            Err(DecodeError::Malformed(_))
+        ));
+        assert!(matches!(
+            decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]),
+            Err(DecodeError::TooLarge(_))
+        ));
     }
 }

@@ -1,0 +1,269 @@
+//! Shared-memory endpoints over iceoryx2: one per process.
+//!
+//! Every process `P` publishes on the publish-subscribe service `data/P` and is woken
+//! through the event service `event/P`. A sender publishes once and notifies each intended
+//! receiver; receivers drain all their subscriptions when woken and filter by header. Each
+//! run has its own iceoryx2 prefix and root folder, configured in code (no config file),
+//! so runs and parallel tests never see each other's services.
+
+use crate::{decode, encode, Message};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// Why an endpoint operation failed.
+#[derive(Debug, thiserror::Error)]
+#[error("iceoryx2 {what}: {detail}")]
+pub struct IpcError {
+    /// The operation.
+    pub what: &'static str,
+    /// The underlying error.
+    pub detail: String,
+}
+
+fn err<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> IpcError {
+    move |e| IpcError {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// The per-run iceoryx2 namespace.
+#[derive(Debug, Clone)]
+pub struct RunNamespace {
+    /// Prefix of every shared-memory object and file.
+    pub prefix: String,
+    /// Root folder of iceoryx2's files for this run.
+    pub root: String,
+}
+
+impl RunNamespace {
+    /// The namespace of run `run` (a hash of the run folder).
+    ///
+    /// Kept short on purpose: iceoryx2's listener sockets live at `root + prefix + id`, and
+    /// a Unix socket path has 108 bytes.
+    pub fn for_run(run: u64) -> Self {
+        let prefix = format!("dc{:012x}_", run & 0xffff_ffff_ffff);
+        Self {
+            root: format!("/tmp/dyncoop/{prefix}/"),
+            prefix,
+        }
+    }
+
+    /// The iceoryx2 configuration for this namespace.
+    pub fn config(&self) -> Result<Config, IpcError> {
+        let mut c = Config::default();
+        c.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(err("prefix"))?;
+        c.global
+            .set_root_path(&Path::new(self.root.as_bytes()).map_err(err("root path"))?);
+        let ps = &mut c.defaults.publish_subscribe;
+        ps.max_publishers = 2;
+        ps.max_subscribers = 32;
+        ps.max_nodes = 40;
+        ps.subscriber_max_buffer_size = BUFFER;
+        ps.subscriber_max_borrowed_samples = 4;
+        ps.publisher_max_loaned_samples = 4;
+        ps.publisher_history_size = 0;
+        ps.publisher_allocation_strategy = AllocationStrategy::PowerOfTwo;
+        c.defaults.event.max_notifiers = 40;
+        c.defaults.event.max_listeners = 2;
+        c.defaults.event.max_nodes = 40;
+        Ok(c)
+    }
+
+    /// Remove stale resources of dead processes of this namespace.
+    pub fn clean_dead_nodes(&self) -> Result<usize, IpcError> {
+        let c = self.config()?;
+        let mut cleaned = 0;
+        Node::<ipc::Service>::list(&c, |state| {
+            if let NodeState::Dead(dead) = state {
+                if dead.try_remove_stale_resources().is_ok() {
+                    cleaned += 1;
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(err("node list"))?;
+        Ok(cleaned)
+    }
+
+    /// Remove everything of this namespace (after all processes ended).
+    pub fn remove_all(&self) {
+        let _ = self.clean_dead_nodes();
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(&self.root);
+    }
+}
+
+/// Messages a subscriber may hold before the oldest is overwritten. A peer is at most a few
+/// ADMM iterations ahead of a receiver (each iteration needs the receiver's reply), so a
+/// few messages are in flight per peer; this leaves two orders of magnitude of slack.
+const BUFFER: usize = 256;
+const INITIAL_SLICE: usize = 16 << 10;
+
+/// One process's endpoint.
+pub struct Endpoint {
+    name: String,
+    node: Node<ipc::Service>,
+    publisher: Publisher<ipc::Service, [u8], ()>,
+    listener: Listener<ipc::Service>,
+    subscribers: BTreeMap<String, Subscriber<ipc::Service, [u8], ()>>,
+    notifiers: BTreeMap<String, Notifier<ipc::Service>>,
+    /// Bytes sent and received, for the traffic log.
+    pub bytes_sent: u64,
+}
+
+impl Endpoint {
+    /// Create the endpoint `name` (e.g. `agent-3`, `plant`, `launcher`) in `ns`.
+    pub fn new(ns: &RunNamespace, name: &str) -> Result<Self, IpcError> {
+        let c = ns.config()?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(err("node name"))?)
+            .config(&c)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(err("node"))?;
+        let data = node
+            .service_builder(&service(&format!("data/{name}"))?)
+            .publish_subscribe::<[u8]>()
+            .open_or_create()
+            .map_err(err("data service"))?;
+        let publisher = data
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_SLICE)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(err("publisher"))?;
+        let ev = node
+            .service_builder(&service(&format!("event/{name}"))?)
+            .event()
+            .open_or_create()
+            .map_err(err("event service"))?;
+        let listener = ev.listener_builder().create().map_err(err("listener"))?;
+        Ok(Self {
+            name: name.to_string(),
+            node,
+            publisher,
+            listener,
+            subscribers: BTreeMap::new(),
+            notifiers: BTreeMap::new(),
+            bytes_sent: 0,
+        })
+    }
+
+    /// This endpoint's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Subscribe to `peer`'s messages and be able to wake it.
+    pub fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
+        if self.subscribers.contains_key(peer) {
+            return Ok(());
+        }
+        let data = self
+            .node
+            .service_builder(&service(&format!("data/{peer}"))?)
+            .publish_subscribe::<[u8]>()
+            .open_or_create()
+            .map_err(err("peer data service"))?;
+        let sub = data
+            .subscriber_builder()
+            .buffer_size(BUFFER)
+            .create()
+            .map_err(err("subscriber"))?;
+        let ev = self
+            .node
+            .service_builder(&service(&format!("event/{peer}"))?)
+            .event()
+            .open_or_create()
+            .map_err(err("peer event service"))?;
+        let notifier = ev.notifier_builder().create().map_err(err("notifier"))?;
+        self.subscribers.insert(peer.to_string(), sub);
+        self.notifiers.insert(peer.to_string(), notifier);
+        Ok(())
+    }
+
+    /// Publish `msg` once and wake the endpoints in `wake`. Returns the encoded size.
+    pub fn send(&mut self, msg: &Message, wake: &[&str]) -> Result<usize, IpcError> {
+        let bytes = encode(msg);
+        let sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(err("loan"))?;
+        let sample = sample.write_from_slice(&bytes);
+        sample.send().map_err(err("send"))?;
+        for w in wake {
+            if let Some(n) = self.notifiers.get(*w) {
+                // A peer that is gone cannot be woken; its departure is handled elsewhere.
+                let _ = n.notify();
+            }
+        }
+        self.bytes_sent += bytes.len() as u64;
+        Ok(bytes.len())
+    }
+
+    /// Wake `peer` without a message.
+    pub fn wake(&self, peer: &str) {
+        if let Some(n) = self.notifiers.get(peer) {
+            let _ = n.notify();
+        }
+    }
+
+    /// Everything received so far, without waiting: `(peer, bytes, message or decode error)`.
+    pub fn drain(&mut self) -> Vec<(String, usize, Result<Message, crate::DecodeError>)> {
+        let mut out = Vec::new();
+        for (peer, sub) in &self.subscribers {
+            loop {
+                match sub.receive() {
+                    Ok(Some(sample)) => {
+                        let p = sample.payload();
+                        out.push((peer.clone(), p.len(), decode(p)));
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(peer = %peer, error = ?e, "receive failed");
+                        break;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Block until woken or `timeout` passes (no busy waiting). Returns whether woken.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let mut woken = false;
+        match self.listener.timed_wait(|_| woken = true, timeout) {
+            Ok(_) => {}
+            Err(e) => tracing::warn!(error = ?e, "event wait failed"),
+        }
+        // Consume everything pending so the next wait blocks again.
+        let _ = self.listener.try_wait(|_| woken = true);
+        woken
+    }
+
+    /// Wait until `until`, woken early by a notification. Returns false if the time is up.
+    pub fn wait_until(&self, until: Instant) -> bool {
+        let left = until.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return false;
+        }
+        self.wait(left);
+        Instant::now() < until
+    }
+}
+
+fn service(name: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(name).map_err(err("service name"))
+}
