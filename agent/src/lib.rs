@@ -13,9 +13,11 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod convexify;
+pub mod logging;
 pub mod nlp;
 pub mod oracle;
 pub mod problem;
+pub mod process;
 pub mod qp;
 pub mod setup;
 pub mod solver;

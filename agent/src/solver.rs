@@ -59,6 +59,16 @@ pub struct StepReport {
     pub wall_time: f64,
 }
 
+/// What a step changes in an [`AgentSolver`] (see [`AgentSolver::snapshot`]).
+#[derive(Debug, Clone)]
+pub struct SolverState {
+    prev: Option<Vec<f64>>,
+    lambda: Vec<f64>,
+    gamma: Vec<f64>,
+    y_pr: Option<Vec<f64>>,
+    omit_change_once: bool,
+}
+
 /// The solver state one agent keeps across steps.
 pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     id: AgentId,
@@ -116,6 +126,40 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             convexifier: Convexifier::default(),
             qp: Box::new(ClarabelQp::default()),
         }
+    }
+
+    /// The state a step mutates, to roll back a step that a topology change interrupted.
+    pub fn snapshot(&self) -> SolverState {
+        SolverState {
+            prev: self.prev.clone(),
+            lambda: self.lambda.clone(),
+            gamma: self.gamma.clone(),
+            y_pr: self.y_pr.clone(),
+            omit_change_once: self.omit_change_once,
+        }
+    }
+
+    /// Return to a [`snapshot`](Self::snapshot) taken in the same topology.
+    pub fn restore(&mut self, s: SolverState) {
+        self.prev = s.prev;
+        self.lambda = s.lambda;
+        self.gamma = s.gamma;
+        self.y_pr = s.y_pr;
+        self.omit_change_once = s.omit_change_once;
+    }
+
+    /// An input in internal units as SI.
+    pub fn input_to_si(&self, u: &[f64]) -> Vec<f64> {
+        self.model
+            .scaling
+            .input_to_si(&SVector::<f64, NU>::from_column_slice(u))
+            .as_slice()
+            .to_vec()
+    }
+
+    /// Current topology epoch.
+    pub fn epoch(&self) -> u32 {
+        self.epoch
     }
 
     /// Replace the QP backend (e.g. to compare backends).
@@ -197,6 +241,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             step,
             outer: outer as u16,
             inner: inner as u16,
+            sent_at_us: dyncoop_protocol::now_us(),
         }
     }
 

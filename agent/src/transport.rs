@@ -29,13 +29,16 @@ pub enum TransportError {
     /// The peer's end of the connection is closed (its process or thread ended).
     #[error("agent {0} is gone")]
     PeerGone(AgentId),
+    /// A control message (new topology, shutdown) arrived: the step must be abandoned.
+    #[error("interrupted by a control message")]
+    Interrupted,
     /// The transport itself failed.
     #[error("transport failure: {0}")]
     Failed(String),
 }
 
 /// Point-to-point messages between graph neighbours.
-pub trait Transport: Send {
+pub trait Transport {
     /// Send `msg` to agent `to`.
     fn send(&mut self, to: AgentId, msg: &Message) -> Result<(), TransportError>;
     /// Wait for the message matching `key`, buffering others that arrive meanwhile.

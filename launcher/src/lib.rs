@@ -2,21 +2,26 @@
 //! folder. `main.rs` is argument parsing over [`run_in_process`].
 #![deny(missing_docs)]
 
+pub mod multi;
+pub mod remote;
 pub mod summary;
+pub mod traffic;
 
 use anyhow::Context;
 use dyncoop_agent::setup::SatelliteSetup;
 use dyncoop_agent::solver::AgentSolver;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::{Dynamics, Satellite};
+use dyncoop_plant_sim::record::{record_step, AgentStep};
 use dyncoop_plant_sim::{Plant, TrajectoryWriter};
+use dyncoop_protocol::StepStats;
 use dyncoop_protocol::{AgentId, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use summary::{CostParts, EventRecord, StepRecord, Summary};
+use summary::{EventRecord, Summary};
 
 /// Options of one run.
 #[derive(Debug, Clone, Default)]
@@ -28,6 +33,8 @@ pub struct RunOptions {
     /// Print a progress line per step to stderr.
     pub progress: bool,
 }
+
+pub use multi::run_processes;
 
 /// The default run folder for a scenario: `runs/<name>-<YYYYmmdd-HHMMSS>` (UTC).
 pub fn default_run_dir(s: &Scenario) -> PathBuf {
@@ -54,6 +61,7 @@ pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summar
         qp_fallbacks: 0,
         error: None,
         events: Vec::new(),
+        failures: Vec::new(),
         per_step: Vec::new(),
     };
     let started = Instant::now();
@@ -143,43 +151,28 @@ fn closed_loop(
         let t0 = Instant::now();
         let reports = team.step(t, &x0).with_context(|| format!("step {t}"))?;
         let wall = t0.elapsed().as_secs_f64();
-        let mut rows = BTreeMap::new();
-        let mut inputs = BTreeMap::new();
-        let mut rec = StepRecord {
-            step: t,
-            wall_time_s: wall,
-            cost: CostParts::default(),
-            qp_solves: 0,
-            qp_fallbacks: 0,
-            dropped_curvature: 0,
-            max_input_violation: 0.0,
-            max_state_violation: 0.0,
-            agents: team.ids(),
-        };
+        let mut contrib = BTreeMap::new();
         for (id, r) in team.ids().into_iter().zip(&reports) {
             let u = scaling.input_to_si(&SVector::<f64, 2>::from_column_slice(&r.u0));
-            let x = states[&id];
-            for k in 0..2 {
-                rec.max_input_violation = rec
-                    .max_input_violation
-                    .max(c.input_min[k] - u[k])
-                    .max(u[k] - c.input_max[k]);
-            }
-            for k in 0..4 {
-                rec.max_state_violation = rec
-                    .max_state_violation
-                    .max(c.state_min[k] - x[k])
-                    .max(x[k] - c.state_max[k]);
-            }
-            rec.cost.tracking += r.cost[0];
-            rec.cost.cooperation += r.cost[1];
-            rec.cost.change += r.cost[2];
-            rec.qp_solves += r.qp_solves;
-            rec.qp_fallbacks += r.qp_fallbacks;
-            rec.dropped_curvature += r.dropped_curvature;
-            rows.insert(id, (x, u));
-            inputs.insert(id, u);
+            let stats = StepStats {
+                cost: r.cost,
+                qp_solves: r.qp_solves,
+                qp_fallbacks: r.qp_fallbacks,
+                dropped_curvature: r.dropped_curvature,
+                wall_time: r.wall_time,
+            };
+            contrib.insert(
+                id,
+                AgentStep {
+                    x: states[&id],
+                    u,
+                    stats,
+                },
+            );
         }
+        let rec = record_step(t, wall, &contrib, c);
+        let rows: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, (a.x, a.u))).collect();
+        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, a.u)).collect();
         csv.write_step(t, &rows)?;
         plant.step(t, &inputs)?;
         summary.qp_fallbacks += rec.qp_fallbacks as u64;

@@ -1,7 +1,9 @@
 use clap::{Parser, Subcommand};
-use dyncoop_launcher::{run_in_process, RunOptions};
+use dyncoop_launcher::{run_in_process, run_processes, RunOptions};
 use dyncoop_protocol::Scenario;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// Distributed MPC for dynamic cooperation, one agent per vehicle.
 #[derive(Parser)]
@@ -17,7 +19,8 @@ enum Command {
     Run {
         /// Scenario file (TOML).
         scenario: PathBuf,
-        /// Run all agents as threads of this process with the plant in-process.
+        /// Run all agents as threads of this process with the plant in-process (default: one
+        /// process per agent and one for the plant, over shared memory).
         #[arg(long)]
         in_process: bool,
         /// Run only this many steps.
@@ -26,6 +29,20 @@ enum Command {
         /// Run folder (default: runs/<scenario>-<time>).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Remove agents from a live run (they leave at the next step boundary).
+    Remove {
+        /// The run folder of the live run.
+        #[arg(long)]
+        run: PathBuf,
+        /// Agents to remove.
+        #[arg(required = true)]
+        agents: Vec<u32>,
+    },
+    /// Summarize the message traffic of a finished run (needs RUST_LOG=info,traffic=debug).
+    Traffic {
+        /// The run folder.
+        run: PathBuf,
     },
     /// Validate a scenario file and print its resolved form.
     Check {
@@ -57,17 +74,19 @@ fn run() -> anyhow::Result<()> {
             out,
         } => {
             let s = Scenario::load(&scenario)?;
-            if !in_process {
-                anyhow::bail!("the multi-process runtime is not part of this build yet; run with --in-process");
-            }
-            let (summary, dir) = run_in_process(
-                &s,
-                &RunOptions {
-                    steps,
-                    out,
-                    progress: true,
-                },
-            )?;
+            let opts = RunOptions {
+                steps,
+                out,
+                progress: true,
+            };
+            let (summary, dir) = if in_process {
+                run_in_process(&s, &opts)?
+            } else {
+                let stop = Arc::new(AtomicBool::new(false));
+                let flag = stop.clone();
+                ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;
+                run_processes(&s, &opts, stop)?
+            };
             let times: Vec<f64> = summary.per_step.iter().map(|r| r.wall_time_s).collect();
             let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
             let last = summary.per_step.last();
@@ -79,6 +98,13 @@ fn run() -> anyhow::Result<()> {
                 summary.qp_fallbacks,
                 dir.display()
             );
+        }
+        Command::Remove { run, agents } => {
+            dyncoop_launcher::remote::remove(&run, &agents)?;
+            println!("agents {agents:?} leave {} at the next step", run.display());
+        }
+        Command::Traffic { run } => {
+            print!("{}", dyncoop_launcher::traffic::table(&run)?);
         }
         Command::Check { scenario } => {
             let s = Scenario::load(&scenario)?;

@@ -1,41 +1,8 @@
 //! `summary.json`: what a run did, step by step.
 
+pub use dyncoop_plant_sim::record::{CostParts, StepRecord};
 use dyncoop_protocol::AgentId;
 use serde::Serialize;
-
-/// Cost parts summed over the live agents, each evaluated at the agent's local solution.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
-pub struct CostParts {
-    /// Σ_i J_tr,i: tracking of the artificial references.
-    pub tracking: f64,
-    /// Σ_i W_i: the cooperation objective.
-    pub cooperation: f64,
-    /// Σ_i V_Δ,i: the change penalty (0 when omitted).
-    pub change: f64,
-}
-
-/// One closed-loop step.
-#[derive(Debug, Clone, Serialize)]
-pub struct StepRecord {
-    /// Step index.
-    pub step: u32,
-    /// Wall time of the whole step (all agents' d-SQP/ADMM), s.
-    pub wall_time_s: f64,
-    /// Cost parts.
-    pub cost: CostParts,
-    /// Local QP solves, summed over agents.
-    pub qp_solves: u32,
-    /// Local QPs that failed and fell back to the shifted candidate.
-    pub qp_fallbacks: u32,
-    /// Outer iterations (summed over agents) in which the constraint curvature was dropped.
-    pub dropped_curvature: u32,
-    /// Largest violation of an input bound by an applied input, SI (0 if none).
-    pub max_input_violation: f64,
-    /// Largest violation of a state bound by a plant state at this step, SI (0 if none).
-    pub max_state_violation: f64,
-    /// Live agents.
-    pub agents: Vec<AgentId>,
-}
 
 /// A topology event that took effect.
 #[derive(Debug, Clone, Serialize)]
@@ -50,12 +17,25 @@ pub struct EventRecord {
     pub epoch: u32,
 }
 
+/// A process that ended without being told to.
+#[derive(Debug, Clone, Serialize)]
+pub struct FailureRecord {
+    /// The agent.
+    pub agent: AgentId,
+    /// The step under way when its exit was seen (solved again without it).
+    pub step: u32,
+    /// Its exit status.
+    pub status: String,
+    /// Topology epoch announced after it.
+    pub epoch: u32,
+}
+
 /// Everything `summary.json` holds.
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
     /// Scenario name.
     pub scenario: String,
-    /// `"in-process"`.
+    /// `"in-process"` or `"processes"`.
     pub mode: String,
     /// Steps asked for.
     pub steps_requested: u32,
@@ -69,6 +49,8 @@ pub struct Summary {
     pub error: Option<String>,
     /// Events.
     pub events: Vec<EventRecord>,
+    /// Agent failures (process exits), in order.
+    pub failures: Vec<FailureRecord>,
     /// Per step.
     pub per_step: Vec<StepRecord>,
 }

@@ -3,6 +3,9 @@
 //! when a run stops early.
 #![deny(missing_docs)]
 
+pub mod process;
+pub mod record;
+
 use dyncoop_dynamics::{Dynamics, Integrator, Sampled, Scaling};
 use dyncoop_protocol::AgentId;
 use nalgebra::SVector;

@@ -75,20 +75,48 @@ impl RunNamespace {
         Ok(c)
     }
 
-    /// Remove stale resources of dead processes of this namespace.
-    pub fn clean_dead_nodes(&self) -> Result<usize, IpcError> {
+    /// The namespace with this prefix (as found under `/tmp/dyncoop`).
+    pub fn from_prefix(prefix: &str) -> Self {
+        Self {
+            root: format!("/tmp/dyncoop/{prefix}/"),
+            prefix: prefix.to_string(),
+        }
+    }
+
+    /// Remove stale resources of dead processes of this namespace; returns (cleaned, alive).
+    pub fn clean_dead_nodes(&self) -> Result<(usize, usize), IpcError> {
         let c = self.config()?;
-        let mut cleaned = 0;
+        let (mut cleaned, mut alive) = (0, 0);
         Node::<ipc::Service>::list(&c, |state| {
-            if let NodeState::Dead(dead) = state {
-                if dead.try_remove_stale_resources().is_ok() {
-                    cleaned += 1;
+            match state {
+                NodeState::Dead(dead) => {
+                    if dead.try_remove_stale_resources().is_ok() {
+                        cleaned += 1;
+                    }
                 }
+                NodeState::Alive(_) => alive += 1,
+                _ => {}
             }
             CallbackProgression::Continue
         })
         .map_err(err("node list"))?;
-        Ok(cleaned)
+        Ok((cleaned, alive))
+    }
+
+    /// Clean every run namespace under `/tmp/dyncoop` whose processes are all dead
+    /// (left behind by crashed or killed runs). Returns how many were removed.
+    pub fn clean_stale_runs() -> usize {
+        let mut removed = 0;
+        if let Ok(entries) = std::fs::read_dir("/tmp/dyncoop") {
+            for e in entries.flatten() {
+                let ns = Self::from_prefix(&e.file_name().to_string_lossy());
+                if matches!(ns.clean_dead_nodes(), Ok((_, 0))) {
+                    ns.remove_all();
+                    removed += 1;
+                }
+            }
+        }
+        removed
     }
 
     /// Remove everything of this namespace (after all processes ended).

@@ -24,6 +24,16 @@ pub struct Header {
     pub outer: u16,
     /// Inner (ADMM) iteration.
     pub inner: u16,
+    /// When it was sent, µs since the Unix epoch (for latency in the traffic log).
+    pub sent_at_us: u64,
+}
+
+/// Microseconds since the Unix epoch, for [`Header::sent_at_us`].
+pub fn now_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0)
 }
 
 /// A holder's current values of the receiver's shared variables (ADMM, step 1 of consensus).
@@ -122,6 +132,20 @@ pub enum Payload {
     Actuation(Actuation),
     /// See [`Control`].
     Control(Control),
+    /// A process is connected and ready (to the launcher).
+    Ready,
+    /// The plant finished the run after this many steps (to the launcher).
+    Finished {
+        /// Steps completed.
+        steps: u32,
+        /// Why it ended early, if it did.
+        error: Option<String>,
+    },
+    /// A request to remove agents from a live run (`launcher remove`, to the launcher).
+    RemoveRequest {
+        /// The agents.
+        agents: Vec<AgentId>,
+    },
 }
 
 /// The kind of a payload, as a key for matching messages to the wait that expects them.
@@ -139,6 +163,8 @@ pub enum Kind {
     Actuation,
     /// [`Payload::Control`].
     Control,
+    /// [`Payload::Ready`], [`Payload::Finished`], [`Payload::RemoveRequest`].
+    Lifecycle,
 }
 
 /// A message: header and payload.
@@ -160,6 +186,9 @@ impl Payload {
             Payload::Measurement(_) => Kind::Measurement,
             Payload::Actuation(_) => Kind::Actuation,
             Payload::Control(_) => Kind::Control,
+            Payload::Ready | Payload::Finished { .. } | Payload::RemoveRequest { .. } => {
+                Kind::Lifecycle
+            }
         }
     }
 }

@@ -219,6 +219,13 @@ pub struct RuntimeSpec {
     /// Longest a process waits for a peer's message before declaring it gone, s.
     #[serde(default = "default_deadline")]
     pub deadline_s: f64,
+    /// Longest the plant waits for all inputs of one step (a whole d-SQP/ADMM solve), s.
+    #[serde(default = "default_step_timeout")]
+    pub step_timeout_s: f64,
+}
+
+fn default_step_timeout() -> f64 {
+    600.0
 }
 
 fn default_deadline() -> f64 {
@@ -229,6 +236,7 @@ impl Default for RuntimeSpec {
     fn default() -> Self {
         Self {
             deadline_s: default_deadline(),
+            step_timeout_s: default_step_timeout(),
         }
     }
 }
@@ -478,6 +486,7 @@ impl Scenario {
             return Err(bad("events", "the events remove every agent".into()));
         }
         positive(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
+        positive(self.runtime.step_timeout_s, "runtime.step_timeout_s", &bad)?;
         Ok(())
     }
 

@@ -1,0 +1,380 @@
+//! The agent process: the core solver over iceoryx2, driven by the plant's measurements and
+//! the launcher's control messages.
+
+use crate::setup::SatelliteSetup;
+use crate::solver::{AgentSolver, SolverState};
+use crate::transport::{Transport, TransportError};
+use dyncoop_dynamics::Satellite;
+use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
+use dyncoop_protocol::{
+    now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload,
+    Scenario, StepStats, PROTOCOL_VERSION,
+};
+use nalgebra::SVector;
+use std::collections::{HashMap, VecDeque};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Endpoint name of agent `id`.
+pub fn agent_name(id: AgentId) -> String {
+    format!("agent-{id}")
+}
+
+/// [`Transport`] over an iceoryx2 [`Endpoint`]. Control and measurement messages that arrive
+/// while the solver waits are queued for the process loop; a control message interrupts the
+/// wait so a step under an old topology is abandoned promptly.
+pub struct IpcTransport {
+    ep: Endpoint,
+    me: AgentId,
+    run: u64,
+    deadline: Duration,
+    pending: HashMap<Key, Message>,
+    /// Control messages not yet handled.
+    pub controls: VecDeque<Control>,
+    /// Measurements not yet handled: `(header, measurement)`.
+    pub measurements: VecDeque<(Header, Measurement)>,
+    last_broadcast: Option<Key>,
+    /// The step being solved; a topology change for a later step does not interrupt it.
+    pub in_progress: Option<u32>,
+}
+
+/// Whether `c` must interrupt the solve of step `in_progress`.
+fn interrupts(c: &Control, in_progress: Option<u32>) -> bool {
+    match c {
+        Control::Shutdown => true,
+        Control::Topology { from_step, .. } => in_progress.is_none_or(|s| *from_step <= s),
+    }
+}
+
+impl IpcTransport {
+    /// Wrap `ep` for agent `me`.
+    pub fn new(ep: Endpoint, me: AgentId, run: u64, deadline: Duration) -> Self {
+        Self {
+            ep,
+            me,
+            run,
+            deadline,
+            pending: HashMap::new(),
+            controls: VecDeque::new(),
+            measurements: VecDeque::new(),
+            last_broadcast: None,
+            in_progress: None,
+        }
+    }
+
+    /// The endpoint (to send to the plant or launcher).
+    pub fn endpoint(&mut self) -> &mut Endpoint {
+        &mut self.ep
+    }
+
+    /// Move everything received into the queues.
+    pub fn pump(&mut self) {
+        for (peer, bytes, m) in self.ep.drain() {
+            let m = match m {
+                Ok(m) => m,
+                Err(e) => {
+                    tracing::warn!(from = %peer, error = %e, "dropping a malformed message");
+                    continue;
+                }
+            };
+            if m.header.run != self.run {
+                tracing::warn!(from = %peer, run = m.header.run, "dropping a message of another run");
+                continue;
+            }
+            let kind = m.payload.kind();
+            if let Payload::Proposal(p) = &m.payload {
+                if p.to != self.me {
+                    continue;
+                }
+            }
+            if matches!(kind, Kind::Actuation | Kind::Lifecycle) {
+                continue;
+            }
+            tracing::debug!(
+                target: "traffic",
+                run = self.run, sender = %peer, receiver = %self.ep.name(), kind = ?kind,
+                step = m.header.step, outer = m.header.outer, inner = m.header.inner, bytes,
+                latency_us = now_us().saturating_sub(m.header.sent_at_us), "recv"
+            );
+            match m.payload {
+                Payload::Control(c) => self.controls.push_back(c),
+                Payload::Measurement(x) => self.measurements.push_back((m.header, x)),
+                _ => {
+                    self.pending.insert(m.key(), m);
+                }
+            }
+        }
+    }
+
+    /// Block until something arrives or `timeout` passes.
+    pub fn wait(&mut self, timeout: Duration) {
+        self.ep.wait(timeout);
+        self.pump();
+    }
+
+    /// Forget buffered data-plane messages (after a topology change: they belong to the old epoch).
+    pub fn clear_pending(&mut self) {
+        self.pending.retain(|k, _| k.kind == Kind::Plan);
+        self.last_broadcast = None;
+    }
+}
+
+impl Transport for IpcTransport {
+    fn send(&mut self, to: AgentId, msg: &Message) -> Result<(), TransportError> {
+        let receiver = agent_name(to);
+        // Plans and consensus replies are the same for every neighbour: publish once and
+        // wake each receiver; proposals differ per owner.
+        let key = msg.key();
+        let fresh = matches!(msg.payload, Payload::Proposal(_)) || self.last_broadcast != Some(key);
+        let bytes = if fresh {
+            self.last_broadcast = Some(key);
+            self.ep
+                .send(msg, &[receiver.as_str()])
+                .map_err(|e| TransportError::Failed(e.to_string()))?
+        } else {
+            self.ep.wake(&receiver);
+            0
+        };
+        tracing::debug!(
+            target: "traffic",
+            run = self.run, sender = %self.ep.name(), receiver = %receiver, kind = ?msg.payload.kind(),
+            step = msg.header.step, outer = msg.header.outer, inner = msg.header.inner, bytes, "send"
+        );
+        Ok(())
+    }
+
+    fn recv(&mut self, key: Key) -> Result<Message, TransportError> {
+        let until = Instant::now() + self.deadline;
+        loop {
+            self.pump();
+            if self
+                .controls
+                .iter()
+                .any(|c| interrupts(c, self.in_progress))
+            {
+                return Err(TransportError::Interrupted);
+            }
+            if let Some(m) = self.pending.remove(&key) {
+                return Ok(m);
+            }
+            if !self.ep.wait_until(until) {
+                self.pump();
+                if let Some(m) = self.pending.remove(&key) {
+                    return Ok(m);
+                }
+                return Err(TransportError::Timeout {
+                    from: key.sender,
+                    kind: key.kind,
+                    step: key.step,
+                    outer: key.outer,
+                    inner: key.inner,
+                    deadline: self.deadline,
+                });
+            }
+        }
+    }
+}
+
+/// Errors that end an agent process.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentProcessError {
+    /// The scenario in the run folder is unreadable.
+    #[error(transparent)]
+    Scenario(#[from] dyncoop_protocol::ScenarioError),
+    /// iceoryx2 failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// The agent is not in the scenario.
+    #[error("agent {0} is not in the scenario")]
+    UnknownAgent(AgentId),
+}
+
+/// Run agent `id` of the run whose resolved scenario is `scenario`, until removed or shut down.
+pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), AgentProcessError> {
+    if !scenario.agent_ids().contains(&id) {
+        return Err(AgentProcessError::UnknownAgent(id));
+    }
+    let ns = RunNamespace::for_run(run);
+    let mut ep = Endpoint::new(&ns, &agent_name(id))?;
+    ep.connect("plant")?;
+    ep.connect("launcher")?;
+    // Connect to every agent up front: after a removal new neighbours appear, and a
+    // subscription made then could miss their first messages.
+    for other in scenario.agent_ids().into_iter().filter(|&a| a != id) {
+        ep.connect(&agent_name(other))?;
+    }
+    let setup = SatelliteSetup::from_scenario(scenario);
+    let alive = scenario.agent_ids().into_iter().collect();
+    let mut solver: AgentSolver<Satellite, 4, 2> = AgentSolver::new(
+        id,
+        run,
+        setup.model,
+        setup.spec.clone(),
+        Arc::new(setup.coop),
+        setup.settings,
+        &scenario.topology(&alive),
+    );
+    let deadline = Duration::from_secs_f64(scenario.runtime.deadline_s);
+    let mut tr = IpcTransport::new(ep, id, run, deadline);
+    let hello = |step: u32, epoch: u32, payload: Payload| Message {
+        header: Header {
+            version: PROTOCOL_VERSION,
+            run,
+            sender: id,
+            epoch,
+            step,
+            outer: 0,
+            inner: 0,
+            sent_at_us: now_us(),
+        },
+        payload,
+    };
+    tr.endpoint()
+        .send(&hello(0, 0, Payload::Ready), &["launcher"])?;
+    // The step being solved: its measurement and the solver state at its start.
+    let mut current: Option<(u32, SVector<f64, 4>, SolverState)> = None;
+    let mut started = false;
+    let mut deferred: Vec<Control> = Vec::new();
+    loop {
+        tr.pump();
+        if let Some(c) = tr.controls.pop_front() {
+            match &c {
+                Control::Shutdown => return Ok(()),
+                Control::Topology { from_step, .. } => {
+                    if !started {
+                        // Epoch 0 from the launcher: everyone is connected, go.
+                        started = true;
+                    } else if current.as_ref().is_some_and(|(s, _, _)| from_step > s) {
+                        deferred.push(c);
+                    } else if !adopt(&mut solver, &mut tr, c, &mut current, &hello)? {
+                        return Ok(());
+                    }
+                }
+            }
+            continue;
+        }
+        if let Some((h, m)) = tr.measurements.pop_front() {
+            // Topologies announced for this step take effect before it is solved.
+            let due: Vec<Control> = deferred
+                .iter()
+                .filter(
+                    |c| matches!(c, Control::Topology { from_step, .. } if *from_step <= h.step),
+                )
+                .cloned()
+                .collect();
+            deferred.retain(
+                |c| !matches!(c, Control::Topology { from_step, .. } if *from_step <= h.step),
+            );
+            current = None;
+            for c in due {
+                if !adopt(&mut solver, &mut tr, c, &mut current, &hello)? {
+                    return Ok(());
+                }
+            }
+            if h.epoch > solver.epoch() {
+                // The topology message was sent before this measurement; it is on its way.
+                tr.measurements.push_front((h, m));
+                tr.wait(Duration::from_millis(100));
+                continue;
+            }
+            let Some((_, xs)) = m.states.iter().find(|(a, _)| *a == id) else {
+                continue;
+            };
+            let x = setup
+                .model
+                .scaling
+                .state_from_si(&SVector::from_column_slice(xs));
+            current = Some((h.step, x, solver.snapshot()));
+            tr.in_progress = Some(h.step);
+            solve(&mut solver, &mut tr, h.step, &x, &mut current, &hello)?;
+            continue;
+        }
+        tr.wait(deadline);
+    }
+}
+
+/// Adopt a topology now; re-solves the step under way. Returns false if this agent was removed.
+fn adopt(
+    solver: &mut AgentSolver<Satellite, 4, 2>,
+    tr: &mut IpcTransport,
+    c: Control,
+    current: &mut Option<(u32, SVector<f64, 4>, SolverState)>,
+    hello: &impl Fn(u32, u32, Payload) -> Message,
+) -> Result<bool, AgentProcessError> {
+    let Control::Topology {
+        epoch,
+        neighbours,
+        cause,
+        ..
+    } = c
+    else {
+        return Ok(true);
+    };
+    let id = solver.id();
+    if !neighbours.iter().any(|(a, _)| *a == id) {
+        tracing::info!(agent = id, epoch, cause = %cause, "removed from the run");
+        return Ok(false);
+    }
+    if epoch <= solver.epoch() {
+        return Ok(true);
+    }
+    // Roll back a step that was under way (or already answered): it is solved again in the
+    // new topology.
+    if let Some((_, _, state)) = current.as_ref() {
+        solver.restore(state.clone());
+    }
+    solver.set_topology(epoch, &neighbours);
+    tr.clear_pending();
+    tracing::info!(agent = id, epoch, cause = %cause, "new topology");
+    if let Some((step, x, _)) = current.clone() {
+        *current = Some((step, x, solver.snapshot()));
+        solve(solver, tr, step, &x, current, hello)?;
+    }
+    Ok(true)
+}
+
+fn solve(
+    solver: &mut AgentSolver<Satellite, 4, 2>,
+    tr: &mut IpcTransport,
+    step: u32,
+    x: &SVector<f64, 4>,
+    current: &mut Option<(u32, SVector<f64, 4>, SolverState)>,
+    hello: &impl Fn(u32, u32, Payload) -> Message,
+) -> Result<(), AgentProcessError> {
+    match solver.step(step, x, tr) {
+        Ok(r) => {
+            let act = Actuation {
+                input: solver.input_to_si(&r.u0),
+                predicted_states: r.w
+                    [solver.layout().x(1)..solver.layout().x(solver.layout().horizon) + 4]
+                    .to_vec(),
+                cooperation_output: r.w
+                    [solver.layout().yt()..solver.layout().yt() + solver.layout().y_len()]
+                    .to_vec(),
+                stats: StepStats {
+                    cost: r.cost,
+                    qp_solves: r.qp_solves,
+                    qp_fallbacks: r.qp_fallbacks,
+                    dropped_curvature: r.dropped_curvature,
+                    wall_time: r.wall_time,
+                },
+            };
+            tr.endpoint().send(
+                &hello(step, solver.epoch(), Payload::Actuation(act)),
+                &["plant"],
+            )?;
+        }
+        Err(TransportError::Interrupted) => {
+            // Handled by the loop: the control message is queued.
+        }
+        Err(e) => {
+            // A neighbour is late or gone: wait for the launcher's verdict (a new topology)
+            // rather than guess; the step is re-solved then.
+            tracing::warn!(agent = solver.id(), step, error = %e, "step abandoned; waiting for the launcher");
+            if let Some((_, _, state)) = current {
+                solver.restore(state.clone());
+            }
+        }
+    }
+    Ok(())
+}

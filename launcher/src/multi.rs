@@ -1,0 +1,459 @@
+//! The multi-process runtime: one plant process and one process per agent, over iceoryx2.
+
+use crate::summary::{EventRecord, FailureRecord, StepRecord, Summary};
+use crate::{default_run_dir, RunOptions};
+use anyhow::{bail, Context};
+use dyncoop_agent::process::agent_name;
+use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
+use dyncoop_protocol::{
+    now_us, AgentId, Control, Header, Message, Payload, Scenario, PROTOCOL_VERSION,
+};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Endpoint name through which `launcher remove` reaches a live launcher.
+pub const REMOTE: &str = "remote";
+
+/// The run id of a run folder (written into `run.json` by [`run_processes`]).
+pub fn read_run_id(dir: &Path) -> anyhow::Result<u64> {
+    let text = std::fs::read_to_string(dir.join("run.json"))
+        .with_context(|| format!("{} is not a live run folder (no run.json)", dir.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).context("run.json is malformed")?;
+    v["run"].as_u64().context("run.json has no run id")
+}
+
+fn bin_dir() -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let mut dir = exe
+        .parent()
+        .context("executable has no folder")?
+        .to_path_buf();
+    // Test binaries live in target/<profile>/deps; the process binaries one level up.
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    Ok(dir)
+}
+
+fn spawn(dir: &Path, exe: &Path, args: &[String], log_name: &str) -> anyhow::Result<Child> {
+    if !exe.exists() {
+        bail!("{} not found: build the workspace (cargo build --release) so the launcher finds its sibling binaries", exe.display());
+    }
+    let stderr = std::fs::File::create(dir.join(format!("{log_name}.stderr")))?;
+    Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .with_context(|| format!("spawning {}", exe.display()))
+}
+
+struct Launch {
+    ep: Endpoint,
+    run: u64,
+    epoch: u32,
+    alive: BTreeSet<AgentId>,
+}
+
+impl Launch {
+    fn msg(&self, step: u32, payload: Payload) -> Message {
+        Message {
+            header: Header {
+                version: PROTOCOL_VERSION,
+                run: self.run,
+                sender: 0,
+                epoch: self.epoch,
+                step,
+                outer: 0,
+                inner: 0,
+                sent_at_us: now_us(),
+            },
+            payload,
+        }
+    }
+
+    fn broadcast(&mut self, step: u32, c: Control, all: &[AgentId]) -> anyhow::Result<()> {
+        let mut wake: Vec<String> = all.iter().map(|&a| agent_name(a)).collect();
+        wake.push("plant".into());
+        wake.push(REMOTE.into());
+        let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
+        let m = self.msg(step, Payload::Control(c));
+        self.ep.send(&m, &wake)?;
+        Ok(())
+    }
+
+    fn announce(
+        &mut self,
+        s: &Scenario,
+        from_step: u32,
+        gone: &[AgentId],
+        cause: &str,
+    ) -> anyhow::Result<u32> {
+        for g in gone {
+            self.alive.remove(g);
+        }
+        self.epoch += 1;
+        let neighbours = s.topology(&self.alive);
+        tracing::info!(
+            epoch = self.epoch,
+            from_step,
+            ?gone,
+            cause,
+            "announcing topology"
+        );
+        self.broadcast(
+            from_step,
+            Control::Topology {
+                epoch: self.epoch,
+                from_step,
+                neighbours,
+                cause: cause.into(),
+            },
+            &s.agent_ids(),
+        )?;
+        Ok(self.epoch)
+    }
+}
+
+/// Run `s` as processes. Returns the summary and the run folder.
+pub fn run_processes(
+    s: &Scenario,
+    opts: &RunOptions,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<(Summary, PathBuf)> {
+    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("creating run folder {}", dir.display()))?;
+    std::fs::write(dir.join("scenario.toml"), s.to_toml())
+        .context("writing the resolved scenario")?;
+    let steps = opts.steps.unwrap_or(s.steps).min(s.steps);
+    let run = {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        std::fs::canonicalize(&dir)?.hash(&mut h);
+        std::process::id().hash(&mut h);
+        now_us().hash(&mut h);
+        h.finish()
+    };
+    std::fs::write(
+        dir.join("run.json"),
+        serde_json::json!({ "run": run, "launcher_pid": std::process::id() }).to_string(),
+    )?;
+    let stale = RunNamespace::clean_stale_runs();
+    if stale > 0 {
+        tracing::info!(stale, "removed shared memory of dead runs");
+    }
+    let ns = RunNamespace::for_run(run);
+    ns.remove_all();
+    let result = supervise(s, &dir, steps, run, &ns, opts, &stop);
+    ns.remove_all();
+    let (mut summary, outcome) = match result {
+        Ok(v) => (v, Ok(())),
+        Err((v, e)) => (v, Err(e)),
+    };
+    // Whatever happened, the plant's per-step records become the summary.
+    summary.per_step = read_steps(&dir.join("steps.jsonl"));
+    summary.steps_done = summary.per_step.len() as u32;
+    summary.qp_fallbacks = summary.per_step.iter().map(|r| r.qp_fallbacks as u64).sum();
+    if let Err(e) = &outcome {
+        summary.error = Some(format!("{e:#}"));
+    }
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary).expect("summary serializes"),
+    )
+    .context("writing summary.json")?;
+    outcome.map(|()| (summary, dir))
+}
+
+fn read_steps(path: &Path) -> Vec<StepRecord> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    // A line cut by a crash is skipped; every complete line is kept.
+    text.lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+type Supervised = Result<Summary, (Summary, anyhow::Error)>;
+
+fn supervise(
+    s: &Scenario,
+    dir: &Path,
+    steps: u32,
+    run: u64,
+    ns: &RunNamespace,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+) -> Supervised {
+    let started = Instant::now();
+    let mut summary = Summary {
+        scenario: s.name.clone(),
+        mode: "processes".into(),
+        steps_requested: steps,
+        steps_done: 0,
+        wall_time_s: 0.0,
+        qp_fallbacks: 0,
+        error: None,
+        events: Vec::new(),
+        failures: Vec::new(),
+        per_step: Vec::new(),
+    };
+    let mut children: BTreeMap<String, Child> = BTreeMap::new();
+    let r = supervise_inner(
+        s,
+        dir,
+        steps,
+        run,
+        ns,
+        opts,
+        stop,
+        &mut summary,
+        &mut children,
+    );
+    // Stop every child that is still there.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    for (name, c) in children.iter_mut() {
+        while Instant::now() < deadline && matches!(c.try_wait(), Ok(None)) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if matches!(c.try_wait(), Ok(None)) {
+            tracing::warn!(child = %name, "did not exit; killing it");
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+    summary.wall_time_s = started.elapsed().as_secs_f64();
+    match r {
+        Ok(()) => Ok(summary),
+        Err(e) => Err((summary, e)),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn supervise_inner(
+    s: &Scenario,
+    dir: &Path,
+    steps: u32,
+    run: u64,
+    ns: &RunNamespace,
+    opts: &RunOptions,
+    stop: &AtomicBool,
+    summary: &mut Summary,
+    children: &mut BTreeMap<String, Child>,
+) -> anyhow::Result<()> {
+    let bins = bin_dir()?;
+    let mut ep = Endpoint::new(ns, "launcher")?;
+    ep.connect("plant")?;
+    ep.connect(REMOTE)?;
+    for a in s.agent_ids() {
+        ep.connect(&agent_name(a))?;
+    }
+    let scenario_path = dir.join("scenario.toml");
+    children.insert(
+        "plant".into(),
+        spawn(
+            dir,
+            &bins.join("plant-sim"),
+            &[
+                "--run-dir".into(),
+                dir.display().to_string(),
+                "--run".into(),
+                run.to_string(),
+                "--steps".into(),
+                steps.to_string(),
+            ],
+            "plant",
+        )?,
+    );
+    for a in s.agent_ids() {
+        let args = vec![
+            "--scenario".into(),
+            scenario_path.display().to_string(),
+            "--id".into(),
+            a.to_string(),
+            "--run".into(),
+            run.to_string(),
+            "--log".into(),
+            dir.join(format!("agent-{a}.log")).display().to_string(),
+        ];
+        children.insert(
+            agent_name(a),
+            spawn(dir, &bins.join("agent"), &args, &agent_name(a))?,
+        );
+    }
+    let mut l = Launch {
+        ep,
+        run,
+        epoch: 0,
+        alive: s.agent_ids().into_iter().collect(),
+    };
+    // Ready barrier: every process connected before anyone sends.
+    let mut ready: BTreeSet<String> = BTreeSet::new();
+    let until = Instant::now() + Duration::from_secs_f64(s.runtime.deadline_s);
+    while ready.len() < children.len() {
+        for (peer, _, m) in l.ep.drain() {
+            if let Ok(Message {
+                payload: Payload::Ready,
+                ..
+            }) = m
+            {
+                ready.insert(peer);
+            }
+        }
+        for (name, c) in children.iter_mut() {
+            if let Ok(Some(status)) = c.try_wait() {
+                bail!(
+                    "{name} exited during start-up ({status}); see {}",
+                    dir.join(format!("{name}.stderr")).display()
+                );
+            }
+        }
+        if Instant::now() > until {
+            bail!(
+                "processes not ready within {} s: {:?} missing",
+                s.runtime.deadline_s,
+                children
+                    .keys()
+                    .filter(|k| !ready.contains(*k))
+                    .collect::<Vec<_>>()
+            );
+        }
+        l.ep.wait(Duration::from_millis(100));
+    }
+    let all = s.agent_ids();
+    l.broadcast(
+        0,
+        Control::Topology {
+            epoch: 0,
+            from_step: 0,
+            neighbours: s.topology(&l.alive),
+            cause: "start".into(),
+        },
+        &all,
+    )?;
+    let mut latest = 0u32;
+    let mut announced: BTreeSet<u32> = BTreeSet::new();
+    let mut removed_by_us: BTreeSet<AgentId> = BTreeSet::new();
+    let t0 = Instant::now();
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            l.broadcast(latest, Control::Shutdown, &all)?;
+            bail!("interrupted by the user at step {latest}");
+        }
+        let mut finished = None;
+        let mut requests = Vec::new();
+        for (peer, _, m) in l.ep.drain() {
+            let Ok(m) = m else { continue };
+            match m.payload {
+                Payload::Measurement(_) if peer == "plant" => {
+                    latest = m.header.step;
+                    if opts.progress {
+                        let rate = latest as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+                        let eta = if rate > 0.0 {
+                            (steps - latest) as f64 / rate
+                        } else {
+                            f64::NAN
+                        };
+                        eprintln!("step {latest}/{steps}  {rate:.3} steps/s  ETA {eta:.0} s");
+                    }
+                }
+                Payload::Finished { steps, error } if peer == "plant" => {
+                    finished = Some((steps, error))
+                }
+                Payload::RemoveRequest { agents } if peer == REMOTE => requests.push(agents),
+                _ => {}
+            }
+        }
+        if let Some((_, error)) = finished {
+            l.broadcast(steps, Control::Shutdown, &all)?;
+            if let Some(e) = error {
+                bail!("plant: {e}");
+            }
+            return Ok(());
+        }
+        // Scripted events: announced while the step before them runs; the plant holds the
+        // event's step until the announcement is in.
+        for ev in &s.events {
+            if ev.step <= latest + 1 && !announced.contains(&ev.step) && ev.step < steps {
+                announced.insert(ev.step);
+                let gone: Vec<AgentId> = ev
+                    .remove
+                    .iter()
+                    .copied()
+                    .filter(|a| l.alive.contains(a))
+                    .collect();
+                removed_by_us.extend(&gone);
+                let epoch = l.announce(s, ev.step, &gone, "scripted")?;
+                summary.events.push(EventRecord {
+                    step: ev.step,
+                    kind: "remove".into(),
+                    agents: gone,
+                    epoch,
+                });
+            }
+        }
+        for agents in requests {
+            let gone: Vec<AgentId> = agents.into_iter().filter(|a| l.alive.contains(a)).collect();
+            if gone.is_empty() || gone.len() == l.alive.len() {
+                tracing::warn!(
+                    ?gone,
+                    "ignoring a removal request that names no live agent or all of them"
+                );
+                continue;
+            }
+            removed_by_us.extend(&gone);
+            let epoch = l.announce(s, latest + 1, &gone, "command")?;
+            summary.events.push(EventRecord {
+                step: latest + 1,
+                kind: "remove (command)".into(),
+                agents: gone,
+                epoch,
+            });
+        }
+        // Failures: a process that exits without being told to.
+        let mut dead = Vec::new();
+        for (name, c) in children.iter_mut() {
+            if let Ok(Some(status)) = c.try_wait() {
+                dead.push((name.clone(), status));
+            }
+        }
+        for (name, status) in dead {
+            children.remove(&name);
+            if name == "plant" {
+                bail!(
+                    "the plant exited ({status}) at step {latest}; see {}",
+                    dir.join("plant.log").display()
+                );
+            }
+            let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);
+            if removed_by_us.contains(&id) || !l.alive.contains(&id) {
+                continue;
+            }
+            if l.alive.len() == 1 {
+                bail!("the last agent ({name}) failed ({status})");
+            }
+            tracing::warn!(agent = id, %status, step = latest, "agent failed; re-forming the topology");
+            let epoch = l.announce(s, latest, &[id], "failure")?;
+            summary.failures.push(FailureRecord {
+                agent: id,
+                step: latest,
+                status: status.to_string(),
+                epoch,
+            });
+            summary.events.push(EventRecord {
+                step: latest,
+                kind: "failure".into(),
+                agents: vec![id],
+                epoch,
+            });
+        }
+        l.ep.wait(Duration::from_millis(100));
+    }
+}

@@ -1,0 +1,61 @@
+//! `launcher remove`: ask a live launcher to remove agents.
+
+use crate::multi::{read_run_id, REMOTE};
+use anyhow::{bail, Context};
+use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
+use dyncoop_protocol::{now_us, AgentId, Control, Header, Message, Payload, PROTOCOL_VERSION};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Send the request and wait until the launcher announces the new topology.
+pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
+    let run = read_run_id(run_dir)?;
+    let ns = RunNamespace::for_run(run);
+    let mut ep =
+        Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
+    ep.connect("launcher")?;
+    let msg = Message {
+        header: Header {
+            version: PROTOCOL_VERSION,
+            run,
+            sender: 0,
+            epoch: 0,
+            step: 0,
+            outer: 0,
+            inner: 0,
+            sent_at_us: now_us(),
+        },
+        payload: Payload::RemoveRequest {
+            agents: agents.to_vec(),
+        },
+    };
+    let until = Instant::now() + Duration::from_secs(30);
+    // Re-send until acknowledged: the launcher may not have mapped our publisher yet, and a
+    // sample published before that would be lost.
+    while Instant::now() < until {
+        ep.send(&msg, &["launcher"])?;
+        ep.wait(Duration::from_millis(200));
+        for (_, _, m) in ep.drain() {
+            if let Ok(Message {
+                payload:
+                    Payload::Control(Control::Topology {
+                        cause, neighbours, ..
+                    }),
+                ..
+            }) = m
+            {
+                if cause == "command"
+                    && agents
+                        .iter()
+                        .all(|a| !neighbours.iter().any(|(b, _)| b == a))
+                {
+                    return Ok(());
+                }
+            }
+        }
+    }
+    bail!(
+        "the launcher of {} did not acknowledge the removal within 30 s",
+        run_dir.display()
+    )
+}

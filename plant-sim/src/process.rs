@@ -1,0 +1,281 @@
+//! The plant process: publishes measurements, collects the live agents' inputs, integrates,
+//! and records every step to disk as it goes (`trajectories.csv`, `steps.jsonl`).
+
+use crate::record::{record_step, AgentStep};
+use crate::{Plant, PlantError, TrajectoryWriter};
+use dyncoop_agent::process::agent_name;
+use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_dynamics::{Dynamics, Satellite};
+use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
+use dyncoop_protocol::{
+    now_us, Actuation, AgentId, Control, Header, Measurement, Message, Payload, Scenario,
+    PROTOCOL_VERSION,
+};
+use nalgebra::SVector;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::io::Write;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Why the plant stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum PlantProcessError {
+    /// iceoryx2 failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// Recording failed.
+    #[error(transparent)]
+    Plant(#[from] PlantError),
+    /// Writing `steps.jsonl` failed.
+    #[error("writing steps.jsonl: {0}")]
+    Io(#[from] std::io::Error),
+    /// Live agents did not answer a step in time.
+    #[error("no input from agents {agents:?} for step {step} within {timeout:?}")]
+    Stalled {
+        /// The step.
+        step: u32,
+        /// Agents that did not answer.
+        agents: Vec<AgentId>,
+        /// The timeout.
+        timeout: Duration,
+    },
+    /// The launcher asked to stop.
+    #[error("shut down by the launcher at step {0}")]
+    Shutdown(u32),
+}
+
+struct State {
+    epoch: u32,
+    live: BTreeSet<AgentId>,
+    pending: VecDeque<Control>,
+    /// Steps whose scripted topology change has been applied.
+    scripted_done: BTreeSet<u32>,
+}
+
+/// Run the plant of `scenario` for `steps` steps, recording into `dir`. Returns the steps done.
+pub fn run_plant(
+    scenario: &Scenario,
+    run: u64,
+    dir: &Path,
+    steps: u32,
+) -> Result<u32, PlantProcessError> {
+    let ns = RunNamespace::for_run(run);
+    let mut ep = Endpoint::new(&ns, "plant")?;
+    ep.connect("launcher")?;
+    let ids = scenario.agent_ids();
+    for &a in &ids {
+        ep.connect(&agent_name(a))?;
+    }
+    let setup = SatelliteSetup::from_scenario(scenario);
+    let mut plant = Plant::new(
+        setup.plant.model,
+        setup.plant.h,
+        setup.plant.integrator,
+        setup.plant.substeps,
+        scenario
+            .agents
+            .iter()
+            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
+    );
+    let mut csv = TrajectoryWriter::create(
+        &dir.join("trajectories.csv"),
+        &Satellite::STATE_NAMES,
+        &Satellite::INPUT_NAMES,
+    )?;
+    let mut jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
+    let msg = |step: u32, epoch: u32, payload: Payload| Message {
+        header: Header {
+            version: PROTOCOL_VERSION,
+            run,
+            sender: 0,
+            epoch,
+            step,
+            outer: 0,
+            inner: 0,
+            sent_at_us: now_us(),
+        },
+        payload,
+    };
+    ep.send(&msg(0, 0, Payload::Ready), &["launcher"])?;
+    let mut st = State {
+        epoch: 0,
+        live: ids.iter().copied().collect(),
+        pending: VecDeque::new(),
+        scripted_done: BTreeSet::new(),
+    };
+    // Wait for the start signal (epoch 0).
+    loop {
+        let mut go = false;
+        for (_, _, m) in ep.drain() {
+            if let Ok(Message {
+                payload: Payload::Control(Control::Topology { epoch: 0, .. }),
+                ..
+            }) = m
+            {
+                go = true;
+            }
+        }
+        if go {
+            break;
+        }
+        ep.wait(Duration::from_secs(1));
+    }
+    let step_timeout = Duration::from_secs_f64(scenario.runtime.step_timeout_s);
+    let names = |live: &BTreeSet<AgentId>| -> Vec<String> {
+        live.iter()
+            .map(|&a| agent_name(a))
+            .chain(["launcher".to_string()])
+            .collect()
+    };
+    for t in 0..steps {
+        // A scripted event at t: its topology must be in force before the step starts.
+        let scripted = scenario.events.iter().any(|e| e.step == t);
+        let t_start = Instant::now();
+        loop {
+            collect(&mut ep, &mut st, None, t, &mut BTreeMap::new(), &mut plant)?;
+            if !scripted || st.scripted_done.contains(&t) {
+                break;
+            }
+            if t_start.elapsed() > step_timeout {
+                return Err(PlantProcessError::Stalled {
+                    step: t,
+                    agents: vec![],
+                    timeout: step_timeout,
+                });
+            }
+            ep.wait(Duration::from_millis(200));
+        }
+        let states = plant.states().clone();
+        let m = Measurement {
+            states: states
+                .iter()
+                .map(|(a, x)| (*a, x.as_slice().to_vec()))
+                .collect(),
+        };
+        let wake = names(&st.live);
+        let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
+        ep.send(&msg(t, st.epoch, Payload::Measurement(m)), &wake)?;
+        let started = Instant::now();
+        let mut got: BTreeMap<AgentId, (u32, Actuation)> = BTreeMap::new();
+        loop {
+            collect(&mut ep, &mut st, Some(t), t, &mut got, &mut plant)?;
+            if st
+                .live
+                .iter()
+                .all(|a| got.get(a).is_some_and(|(e, _)| *e == st.epoch))
+            {
+                break;
+            }
+            if started.elapsed() > step_timeout {
+                let missing = st
+                    .live
+                    .iter()
+                    .copied()
+                    .filter(|a| !got.contains_key(a))
+                    .collect();
+                return Err(PlantProcessError::Stalled {
+                    step: t,
+                    agents: missing,
+                    timeout: step_timeout,
+                });
+            }
+            ep.wait(Duration::from_millis(500));
+        }
+        let wall = started.elapsed().as_secs_f64();
+        let states = plant.states().clone();
+        let contrib: BTreeMap<AgentId, AgentStep> = st
+            .live
+            .iter()
+            .map(|a| {
+                let act = &got[a].1;
+                (
+                    *a,
+                    AgentStep {
+                        x: states[a],
+                        u: SVector::from_column_slice(&act.input),
+                        stats: act.stats,
+                    },
+                )
+            })
+            .collect();
+        let rec = record_step(t, wall, &contrib, &scenario.constraints);
+        let rows: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, (a.x, a.u))).collect();
+        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, a.u)).collect();
+        csv.write_step(t, &rows)?;
+        writeln!(
+            jsonl,
+            "{}",
+            serde_json::to_string(&rec).expect("record serializes")
+        )?;
+        jsonl.flush()?;
+        plant.step(t, &inputs)?;
+    }
+    ep.send(
+        &msg(steps, st.epoch, Payload::Finished { steps, error: None }),
+        &["launcher"],
+    )?;
+    Ok(steps)
+}
+
+/// Drain messages: actuations for `step` into `got`, topology changes applied when due.
+fn collect(
+    ep: &mut Endpoint,
+    st: &mut State,
+    in_progress: Option<u32>,
+    step: u32,
+    got: &mut BTreeMap<AgentId, (u32, Actuation)>,
+    plant: &mut Plant<Satellite, 4, 2>,
+) -> Result<(), PlantProcessError> {
+    for (peer, _, m) in ep.drain() {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!(from = %peer, error = %e, "dropping a malformed message");
+                continue;
+            }
+        };
+        match m.payload {
+            Payload::Actuation(a) if m.header.step == step && in_progress == Some(step) => {
+                if st.live.contains(&m.header.sender) {
+                    got.insert(m.header.sender, (m.header.epoch, a));
+                }
+            }
+            Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
+            Payload::Control(c @ Control::Topology { .. }) => st.pending.push_back(c),
+            _ => {}
+        }
+    }
+    // Apply topologies that are due: from_step at or before the step under way (or about to start).
+    let mut keep = VecDeque::new();
+    while let Some(c) = st.pending.pop_front() {
+        let Control::Topology {
+            epoch,
+            from_step,
+            ref neighbours,
+            ref cause,
+        } = c
+        else {
+            continue;
+        };
+        if from_step > step || epoch <= st.epoch {
+            if epoch > st.epoch {
+                keep.push_back(c);
+            }
+            continue;
+        }
+        st.epoch = epoch;
+        if cause == "scripted" {
+            st.scripted_done.insert(from_step);
+        }
+        let live: BTreeSet<AgentId> = neighbours.iter().map(|(a, _)| *a).collect();
+        for gone in st.live.difference(&live) {
+            plant.remove(*gone);
+        }
+        st.live = live;
+        // Inputs computed in the old topology are void: the step is solved again.
+        got.clear();
+        tracing::info!(epoch, step, live = ?st.live, "plant adopted a new topology");
+    }
+    st.pending = keep;
+    Ok(())
+}

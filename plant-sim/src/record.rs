@@ -1,0 +1,89 @@
+//! Per-step records of the closed loop (`steps.jsonl`, and `summary.json`'s `per_step`).
+
+use dyncoop_protocol::AgentId;
+use serde::{Deserialize, Serialize};
+
+/// Cost parts summed over the live agents, each evaluated at the agent's local solution.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
+pub struct CostParts {
+    /// Σ_i J_tr,i: tracking of the artificial references.
+    pub tracking: f64,
+    /// Σ_i W_i: the cooperation objective.
+    pub cooperation: f64,
+    /// Σ_i V_Δ,i: the change penalty (0 when omitted).
+    pub change: f64,
+}
+
+/// One closed-loop step.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StepRecord {
+    /// Step index.
+    pub step: u32,
+    /// Wall time of the whole step (all agents' d-SQP/ADMM), s.
+    pub wall_time_s: f64,
+    /// Cost parts.
+    pub cost: CostParts,
+    /// Local QP solves, summed over agents.
+    pub qp_solves: u32,
+    /// Local QPs that failed and fell back to the shifted candidate.
+    pub qp_fallbacks: u32,
+    /// Outer iterations (summed over agents) in which the constraint curvature was dropped.
+    pub dropped_curvature: u32,
+    /// Largest violation of an input bound by an applied input, SI (0 if none).
+    pub max_input_violation: f64,
+    /// Largest violation of a state bound by a plant state at this step, SI (0 if none).
+    pub max_state_violation: f64,
+    /// Live agents.
+    pub agents: Vec<AgentId>,
+}
+
+/// What one agent contributed to a step: state and applied input (SI) and its solver figures.
+pub struct AgentStep {
+    /// State at the step.
+    pub x: nalgebra::SVector<f64, 4>,
+    /// Input applied during the step.
+    pub u: nalgebra::SVector<f64, 2>,
+    /// Solver figures.
+    pub stats: dyncoop_protocol::StepStats,
+}
+
+/// Assemble the record of step `step` from the live agents' contributions (ascending id).
+pub fn record_step(
+    step: u32,
+    wall_time_s: f64,
+    agents: &std::collections::BTreeMap<AgentId, AgentStep>,
+    c: &dyncoop_protocol::scenario::ConstraintSpec,
+) -> StepRecord {
+    let mut rec = StepRecord {
+        step,
+        wall_time_s,
+        cost: CostParts::default(),
+        qp_solves: 0,
+        qp_fallbacks: 0,
+        dropped_curvature: 0,
+        max_input_violation: 0.0,
+        max_state_violation: 0.0,
+        agents: agents.keys().copied().collect(),
+    };
+    for a in agents.values() {
+        for k in 0..a.u.len() {
+            rec.max_input_violation = rec
+                .max_input_violation
+                .max(c.input_min[k] - a.u[k])
+                .max(a.u[k] - c.input_max[k]);
+        }
+        for k in 0..a.x.len() {
+            rec.max_state_violation = rec
+                .max_state_violation
+                .max(c.state_min[k] - a.x[k])
+                .max(a.x[k] - c.state_max[k]);
+        }
+        rec.cost.tracking += a.stats.cost[0];
+        rec.cost.cooperation += a.stats.cost[1];
+        rec.cost.change += a.stats.cost[2];
+        rec.qp_solves += a.stats.qp_solves;
+        rec.qp_fallbacks += a.stats.qp_fallbacks;
+        rec.dropped_curvature += a.stats.dropped_curvature;
+    }
+    rec
+}
