@@ -152,10 +152,7 @@ pub fn run_processes(
     ns.remove_all();
     let result = supervise(s, &dir, steps, run, &ns, opts, &stop);
     ns.remove_all();
-    let (mut summary, outcome) = match result {
-        Ok(v) => (v, Ok(())),
-        Err((v, e)) => (v, Err(e)),
-    };
+    let (mut summary, outcome) = result;
     // Whatever happened, the plant's per-step records become the summary.
     summary.per_step = read_steps(&dir.join("steps.jsonl"));
     summary.steps_done = summary.per_step.len() as u32;
@@ -181,8 +178,6 @@ fn read_steps(path: &Path) -> Vec<StepRecord> {
         .collect()
 }
 
-type Supervised = Result<Summary, (Summary, anyhow::Error)>;
-
 fn supervise(
     s: &Scenario,
     dir: &Path,
@@ -191,7 +186,7 @@ fn supervise(
     ns: &RunNamespace,
     opts: &RunOptions,
     stop: &AtomicBool,
-) -> Supervised {
+) -> (Summary, anyhow::Result<()>) {
     let started = Instant::now();
     let mut summary = Summary {
         scenario: s.name.clone(),
@@ -230,10 +225,7 @@ fn supervise(
         }
     }
     summary.wall_time_s = started.elapsed().as_secs_f64();
-    match r {
-        Ok(()) => Ok(summary),
-        Err(e) => Err((summary, e)),
-    }
+    (summary, r)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -288,6 +280,9 @@ fn supervise_inner(
             spawn(dir, &bins.join("agent"), &args, &agent_name(a))?,
         );
     }
+    // For tools and tests that need to signal a process of the run.
+    let pids: BTreeMap<&String, u32> = children.iter().map(|(n, c)| (n, c.id())).collect();
+    std::fs::write(dir.join("pids.json"), serde_json::to_string_pretty(&pids)?)?;
     let mut l = Launch {
         ep,
         run,

@@ -235,10 +235,12 @@ fn collect(
             }
         };
         match m.payload {
-            Payload::Actuation(a) if m.header.step == step && in_progress == Some(step) => {
-                if st.live.contains(&m.header.sender) {
-                    got.insert(m.header.sender, (m.header.epoch, a));
-                }
+            Payload::Actuation(a)
+                if m.header.step == step
+                    && in_progress == Some(step)
+                    && st.live.contains(&m.header.sender) =>
+            {
+                got.insert(m.header.sender, (m.header.epoch, a));
             }
             Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
             Payload::Control(c @ Control::Topology { .. }) => st.pending.push_back(c),

@@ -90,9 +90,7 @@ impl RunNamespace {
         Node::<ipc::Service>::list(&c, |state| {
             match state {
                 NodeState::Dead(dead) => {
-                    if dead.try_remove_stale_resources().is_ok() {
-                        cleaned += 1;
-                    }
+                    cleaned += dead.try_remove_stale_resources().is_ok() as usize
                 }
                 NodeState::Alive(_) => alive += 1,
                 _ => {}

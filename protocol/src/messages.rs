@@ -306,6 +306,7 @@ mod tests {
                 step: 12,
                 outer: 2,
                 inner: 39,
+                sent_at_us: 5,
             },
             payload: Payload::Proposal(Proposal {
                 to: 2,

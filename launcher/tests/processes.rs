@@ -1,0 +1,249 @@
+//! The multi-process runtime, driven through the real `launcher` binary: determinism
+//! against the in-process mode, scripted removal, removal on command, SIGKILL of an agent,
+//! and concurrent runs. Each run gets its own folder and iceoryx2 namespace; every wait
+//! has a watchdog so a hang fails the test instead of blocking the suite.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+const WATCHDOG: Duration = Duration::from_secs(300);
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// `satellites_short.toml` made light for tests: the same constellation, problem and
+/// removal at step 15, with L = 2, K = 10 and a 10 s deadline.
+/// Without `keep_event` the removal is dropped (for runs shorter than 16 steps).
+fn light_scenario(tag: &str, steps: u32, keep_event: bool) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("dyncoop-proc-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut text = std::fs::read_to_string(root().join("scenarios/satellites_short.toml")).unwrap();
+    if !keep_event {
+        text.truncate(text.find("[[events]]").unwrap());
+    }
+    let text = text
+        .replace("steps = 40", &format!("steps = {steps}"))
+        .replace("sqp_iterations = 5 ", "sqp_iterations = 2 ")
+        .replace("admm_iterations = 40 ", "admm_iterations = 10 ")
+        + "\n[runtime]\ndeadline_s = 10.0\n";
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, text).unwrap();
+    (file, dir)
+}
+
+fn launcher(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_launcher"));
+    c.args(args);
+    c
+}
+
+fn wait(mut child: Child, what: &str) -> std::process::ExitStatus {
+    let until = Instant::now() + WATCHDOG;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > until {
+            let _ = child.kill();
+            panic!("{what}: watchdog expired");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn run(scenario: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "run",
+        scenario.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let child = launcher(&args).spawn().unwrap();
+    let status = wait(child, "launcher run");
+    assert!(
+        status.success(),
+        "launcher run {:?} failed: {}",
+        extra,
+        std::fs::read_to_string(out.join("summary.json")).unwrap_or_default()
+    );
+}
+
+/// `(step, agent)` of every row.
+fn rows(dir: &Path) -> Vec<(u32, u32)> {
+    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let mut f = l.split(',');
+            (
+                f.next().unwrap().parse().unwrap(),
+                f.next().unwrap().parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn wait_for_steps(dir: &Path, n: usize, child: &mut Child) {
+    let until = Instant::now() + WATCHDOG;
+    while std::fs::read_to_string(dir.join("steps.jsonl"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < n
+    {
+        assert!(Instant::now() < until, "run did not reach step {n}");
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("launcher exited ({status}) before step {n}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn processes_match_in_process_and_removal_takes_effect_works() {
+    let (file, dir) = light_scenario("identical", 18, true);
+    run(&file, &dir.join("mp"), &[]);
+    run(&file, &dir.join("ip"), &["--in-process"]);
+    let a = std::fs::read(dir.join("mp/trajectories.csv")).unwrap();
+    let b = std::fs::read(dir.join("ip/trajectories.csv")).unwrap();
+    assert!(a == b, "multi-process and in-process trajectories differ");
+    let r = rows(&dir.join("mp"));
+    for agent in [2, 4] {
+        assert_eq!(
+            r.iter().filter(|(_, a)| *a == agent).map(|(s, _)| *s).max(),
+            Some(14),
+            "agent {agent} has rows after its removal at 15"
+        );
+    }
+    for agent in [1, 3, 5] {
+        assert_eq!(
+            r.iter().filter(|(_, a)| *a == agent).count(),
+            18,
+            "agent {agent} misses steps"
+        );
+    }
+    let s = summary(&dir.join("mp"));
+    assert_eq!(s["events"][0]["step"], 15);
+    assert_eq!(s["steps_done"], 18);
+}
+
+#[test]
+fn sigkill_of_an_agent_is_survived_works() {
+    let (file, dir) = light_scenario("kill", 12, false);
+    let out = dir.join("run");
+    let mut child = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .spawn()
+    .unwrap();
+    wait_for_steps(&out, 4, &mut child);
+    let pids: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
+    let pid = pids["agent-3"].as_u64().unwrap();
+    assert!(Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let status = wait(child, "launcher run with a killed agent");
+    assert!(
+        status.success(),
+        "{}",
+        std::fs::read_to_string(out.join("summary.json")).unwrap_or_default()
+    );
+    let s = summary(&out);
+    let f = &s["failures"][0];
+    assert_eq!(f["agent"], 3, "summary names the failure: {s}");
+    let failed_at = f["step"].as_u64().unwrap() as u32;
+    let r = rows(&out);
+    for agent in [1, 2, 4, 5] {
+        assert_eq!(
+            r.iter().filter(|(_, a)| *a == agent).count(),
+            12,
+            "survivor {agent} misses steps"
+        );
+    }
+    assert!(r
+        .iter()
+        .filter(|(_, a)| *a == 3)
+        .all(|(st, _)| *st < failed_at + 1));
+    // Nobody waited past the deadline: the step that was interrupted took less than it.
+    let worst = s["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["wall_time_s"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 10.0,
+        "a step took {worst} s, longer than the 10 s deadline"
+    );
+}
+
+#[test]
+fn remove_command_on_a_live_run_works() {
+    let (file, dir) = light_scenario("remove", 10, false);
+    let out = dir.join("run");
+    let mut child = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .spawn()
+    .unwrap();
+    wait_for_steps(&out, 3, &mut child);
+    let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "5"])
+        .spawn()
+        .unwrap();
+    assert!(wait(rm, "launcher remove").success());
+    assert!(wait(child, "launcher run").success());
+    let s = summary(&out);
+    let ev = s["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["kind"] == "remove (command)")
+        .expect("command removal recorded");
+    let from = ev["step"].as_u64().unwrap() as u32;
+    let r = rows(&out);
+    assert!(r.iter().filter(|(_, a)| *a == 5).all(|(st, _)| *st < from));
+    assert_eq!(r.iter().filter(|(_, a)| *a == 1).count(), 10);
+}
+
+#[test]
+fn concurrent_runs_are_identical_works() {
+    let (file, dir) = light_scenario("twins", 5, false);
+    let a = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir.join("a").to_str().unwrap(),
+    ])
+    .spawn()
+    .unwrap();
+    let b = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir.join("b").to_str().unwrap(),
+    ])
+    .spawn()
+    .unwrap();
+    assert!(wait(a, "run a").success());
+    assert!(wait(b, "run b").success());
+    assert!(
+        std::fs::read(dir.join("a/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("b/trajectories.csv")).unwrap()
+    );
+}
