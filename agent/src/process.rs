@@ -36,6 +36,10 @@ pub struct IpcTransport {
     last_broadcast: Option<Key>,
     /// The step being solved; a topology change for a later step does not interrupt it.
     pub in_progress: Option<u32>,
+    /// Current epoch and neighbours, to keep only the messages meant for this agent.
+    pub epoch: u32,
+    /// Neighbours in [`epoch`](Self::epoch).
+    pub neighbours: std::collections::BTreeSet<AgentId>,
 }
 
 /// Whether `c` must interrupt the solve of step `in_progress`.
@@ -59,6 +63,8 @@ impl IpcTransport {
             measurements: VecDeque::new(),
             last_broadcast: None,
             in_progress: None,
+            epoch: 0,
+            neighbours: Default::default(),
         }
     }
 
@@ -90,6 +96,18 @@ impl IpcTransport {
             if matches!(kind, Kind::Actuation | Kind::Lifecycle) {
                 continue;
             }
+            // Every agent's messages reach every agent (all are subscribed, so that a new
+            // neighbour after a removal is heard from its first message on). Keep what is
+            // for us: from a neighbour, or from a later epoch we have not adopted yet.
+            let h = &m.header;
+            let data_plane = matches!(kind, Kind::Proposal | Kind::Consensus | Kind::Plan);
+            if data_plane {
+                let stale = h.epoch < self.epoch || self.in_progress.is_some_and(|s| h.step < s);
+                let foreign = h.epoch == self.epoch && !self.neighbours.contains(&h.sender);
+                if stale || foreign {
+                    continue;
+                }
+            }
             tracing::debug!(
                 target: "traffic",
                 run = self.run, sender = %peer, receiver = %self.ep.name(), kind = ?kind,
@@ -112,10 +130,19 @@ impl IpcTransport {
         self.pump();
     }
 
-    /// Forget buffered data-plane messages (after a topology change: they belong to the old epoch).
-    pub fn clear_pending(&mut self) {
-        self.pending.retain(|k, _| k.kind == Kind::Plan);
+    /// Forget buffered data-plane messages (after a topology change: they belong to the old
+    /// epoch) and adopt the new epoch's neighbours.
+    pub fn set_topology(&mut self, epoch: u32, neighbours: &[AgentId]) {
+        self.epoch = epoch;
+        self.neighbours = neighbours.iter().copied().collect();
+        self.pending.retain(|k, _| k.epoch >= epoch);
         self.last_broadcast = None;
+    }
+
+    /// Forget buffered data-plane messages of finished steps.
+    pub fn clear_pending(&mut self) {
+        let from = self.in_progress.unwrap_or(0);
+        self.pending.retain(|k, _| k.step >= from);
     }
 }
 
@@ -216,6 +243,7 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     );
     let deadline = Duration::from_secs_f64(scenario.runtime.deadline_s);
     let mut tr = IpcTransport::new(ep, id, run, deadline);
+    tr.set_topology(0, &solver.layout().neighbours());
     let hello = |step: u32, epoch: u32, payload: Payload| Message {
         header: Header {
             version: PROTOCOL_VERSION,
@@ -286,6 +314,7 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
                 .state_from_si(&SVector::from_column_slice(xs));
             current = Some((h.step, x, solver.snapshot()));
             tr.in_progress = Some(h.step);
+            tr.clear_pending();
             solve(&mut solver, &mut tr, h.step, &x, &mut current, &hello)?;
             continue;
         }
@@ -324,7 +353,7 @@ fn adopt(
         solver.restore(state.clone());
     }
     solver.set_topology(epoch, &neighbours);
-    tr.clear_pending();
+    tr.set_topology(epoch, &solver.layout().neighbours());
     tracing::info!(agent = id, epoch, cause = %cause, "new topology");
     if let Some((step, x, _)) = current.clone() {
         *current = Some((step, x, solver.snapshot()));

@@ -247,3 +247,36 @@ fn concurrent_runs_are_identical_works() {
             == std::fs::read(dir.join("b/trajectories.csv")).unwrap()
     );
 }
+
+#[test]
+fn traffic_table_lists_graph_edges_works() {
+    let (file, dir) = light_scenario("traffic", 3, false);
+    let out = dir.join("run");
+    let child = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .env("RUST_LOG", "info,traffic=debug")
+    .spawn()
+    .unwrap();
+    assert!(wait(child, "launcher run").success());
+    let o = launcher(&["traffic", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let table = String::from_utf8(o.stdout).unwrap();
+    let edge = |a: &str, b: &str, k: &str| {
+        table
+            .lines()
+            .any(|l| l.split_whitespace().take(3).eq([a, b, k]))
+    };
+    assert!(
+        edge("agent-1", "agent-2", "Proposal") && edge("agent-2", "agent-1", "Consensus"),
+        "{table}"
+    );
+    assert!(edge("plant", "agent-3", "Measurement"), "{table}");
+    // Only graph neighbours talk on the data plane.
+    assert!(!edge("agent-1", "agent-3", "Consensus"), "{table}");
+}
