@@ -386,6 +386,7 @@ fn solve(
                     qp_fallbacks: r.qp_fallbacks,
                     dropped_curvature: r.dropped_curvature,
                     wall_time: r.wall_time,
+                    wait_time: r.wait_time,
                 },
             };
             tr.endpoint().send(

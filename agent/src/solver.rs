@@ -57,6 +57,8 @@ pub struct StepReport {
     pub consensus_residual: Vec<f64>,
     /// Wall time of the local computation (excluding waits is not attempted), s.
     pub wall_time: f64,
+    /// Time spent waiting for neighbours' messages (transport plus their compute), s.
+    pub wait_time: f64,
 }
 
 /// What a step changes in an [`AgentSolver`] (see [`AgentSolver::snapshot`]).
@@ -292,6 +294,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let (n, ylen, yt) = (lay.n, lay.y_len(), lay.yt());
         let neighbours = lay.neighbours();
         let mut w = self.candidate(x0);
+        let mut wait = 0.0;
 
         // Plans: every neighbour's copy of my output starts at my candidate output.
         let plan = Message {
@@ -305,7 +308,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             tr.send(j, &plan)?;
         }
         for &(j, start) in &lay.copies {
-            let m = tr.recv(self.key(j, Kind::Plan, t, 0, 0))?;
+            let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Plan, t, 0, 0)))?;
             let Payload::Plan(p) = m.payload else {
                 unreachable!("key matched a plan")
             };
@@ -328,6 +331,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 self.settings.sqp_iterations * self.settings.admm_iterations,
             ),
             wall_time: 0.0,
+            wait_time: 0.0,
         };
         let rho = self.settings.rho;
         let holders_me: Vec<AgentId> = self
@@ -387,7 +391,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 }
                 let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
                 for &j in &neighbours {
-                    let m = tr.recv(self.key(j, Kind::Proposal, t, l, k))?;
+                    let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
                     let Payload::Proposal(p) = m.payload else {
                         unreachable!("key matched a proposal")
                     };
@@ -419,7 +423,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 zbar.copy_from_slice(&w_local);
                 zbar[yt..yt + ylen].copy_from_slice(&avg);
                 for &(j, start) in &lay.copies {
-                    let m = tr.recv(self.key(j, Kind::Consensus, t, l, k))?;
+                    let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
                     let Payload::Consensus(c) = m.payload else {
                         unreachable!("key matched a consensus")
                     };
@@ -447,6 +451,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.omit_change_once = false;
         report.w = w_local;
         report.wall_time = started.elapsed().as_secs_f64();
+        report.wait_time = wait;
         Ok(report)
     }
 }
@@ -478,6 +483,13 @@ pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         ub: (0..n).map(|k| nlp.ub[k] - w[k]).collect(),
     };
     (data, info)
+}
+
+fn timed<T>(acc: &mut f64, f: impl FnOnce() -> T) -> T {
+    let t = Instant::now();
+    let r = f();
+    *acc += t.elapsed().as_secs_f64();
+    r
 }
 
 fn check_len(from: AgentId, what: &str, got: usize, want: usize) -> Result<(), TransportError> {

@@ -2,6 +2,7 @@
 //! folder. `main.rs` is argument parsing over [`run_in_process`].
 #![deny(missing_docs)]
 
+pub mod bench;
 pub mod multi;
 pub mod remote;
 pub mod summary;
@@ -160,6 +161,7 @@ fn closed_loop(
                 qp_fallbacks: r.qp_fallbacks,
                 dropped_curvature: r.dropped_curvature,
                 wall_time: r.wall_time,
+                wait_time: r.wait_time,
             };
             contrib.insert(
                 id,

@@ -44,6 +44,14 @@ enum Command {
         /// The run folder.
         run: PathBuf,
     },
+    /// Run a scenario in-process and as processes and compare their step times.
+    Bench {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Steps per mode.
+        #[arg(long, default_value_t = 5)]
+        steps: u32,
+    },
     /// Validate a scenario file and print its resolved form.
     Check {
         /// Scenario file (TOML).
@@ -105,6 +113,10 @@ fn run() -> anyhow::Result<()> {
         }
         Command::Traffic { run } => {
             print!("{}", dyncoop_launcher::traffic::table(&run)?);
+        }
+        Command::Bench { scenario, steps } => {
+            let s = Scenario::load(&scenario)?;
+            print!("{}", dyncoop_launcher::bench::compare_modes(&s, steps)?);
         }
         Command::Check { scenario } => {
             let s = Scenario::load(&scenario)?;

@@ -35,6 +35,9 @@ pub struct StepRecord {
     pub max_state_violation: f64,
     /// Live agents.
     pub agents: Vec<AgentId>,
+    /// Mean over agents of the share of their step spent waiting for neighbours' messages.
+    #[serde(default)]
+    pub wait_share: f64,
 }
 
 /// What one agent contributed to a step: state and applied input (SI) and its solver figures.
@@ -64,6 +67,7 @@ pub fn record_step(
         max_input_violation: 0.0,
         max_state_violation: 0.0,
         agents: agents.keys().copied().collect(),
+        wait_share: 0.0,
     };
     for a in agents.values() {
         for k in 0..a.u.len() {
@@ -84,6 +88,7 @@ pub fn record_step(
         rec.qp_solves += a.stats.qp_solves;
         rec.qp_fallbacks += a.stats.qp_fallbacks;
         rec.dropped_curvature += a.stats.dropped_curvature;
+        rec.wait_share += a.stats.wait_time / a.stats.wall_time.max(1e-12) / agents.len() as f64;
     }
     rec
 }

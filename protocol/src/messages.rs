@@ -82,6 +82,8 @@ pub struct StepStats {
     pub dropped_curvature: u32,
     /// Wall time of the agent's step, s.
     pub wall_time: f64,
+    /// Part of it spent waiting for neighbours' messages, s.
+    pub wait_time: f64,
 }
 
 /// Agent → plant: the input to apply now (SI), with the plan it belongs to.

@@ -22,7 +22,9 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    dyncoop_agent::logging::init_json(&a.run_dir.join("plant.log"))?;
+    let log = a.run_dir.join("plant.log");
+    dyncoop_agent::logging::init_json(&log)
+        .map_err(|e| anyhow::anyhow!("cannot open log {}: {e}", log.display()))?;
     let s = Scenario::load(&a.run_dir.join("scenario.toml"))?;
     match dyncoop_plant_sim::process::run_plant(&s, a.run, &a.run_dir, a.steps) {
         Ok(n) => {
