@@ -4,7 +4,10 @@
 
 pub mod bench;
 pub mod multi;
+pub mod plot;
+pub mod progress;
 pub mod remote;
+pub mod report;
 pub mod summary;
 pub mod traffic;
 
@@ -36,6 +39,15 @@ pub struct RunOptions {
 }
 
 pub use multi::run_processes;
+
+/// Draw the run's figures; a plotting failure is reported, never fatal to the run.
+pub fn draw_figures(s: &Scenario, dir: &Path) {
+    let ids = s.agent_ids();
+    let reference = if ids.contains(&3) { 3 } else { ids[0] };
+    if let Err(e) = plot::plot_run(dir, reference) {
+        tracing::warn!(error = %format!("{e:#}"), "could not draw the figures");
+    }
+}
 
 /// The default run folder for a scenario: `runs/<name>-<YYYYmmdd-HHMMSS>` (UTC).
 pub fn default_run_dir(s: &Scenario) -> PathBuf {
@@ -74,6 +86,7 @@ pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summar
     // The summary is written whatever happened: what was recorded is never lost.
     let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
     std::fs::write(dir.join("summary.json"), json).context("writing summary.json")?;
+    draw_figures(s, &dir);
     result.map(|()| (summary, dir))
 }
 
@@ -121,6 +134,7 @@ fn closed_loop(
     )?;
     let scaling = setup.model.scaling;
     let (c, mut epoch) = (&s.constraints, 0u32);
+    let progress = progress::Progress::new(steps, opts.progress);
     for t in 0..steps {
         let gone: Vec<AgentId> = s
             .events
@@ -178,18 +192,10 @@ fn closed_loop(
         csv.write_step(t, &rows)?;
         plant.step(t, &inputs)?;
         summary.qp_fallbacks += rec.qp_fallbacks as u64;
-        if opts.progress {
-            let done = t + 1;
-            let mean =
-                (summary.per_step.iter().map(|r| r.wall_time_s).sum::<f64>() + wall) / done as f64;
-            let eta = mean * (steps - done) as f64;
-            eprintln!(
-                "step {done}/{steps}  {wall:.2} s  cooperation {:.6}  fallbacks {}  ETA {eta:.0} s",
-                rec.cost.cooperation, rec.qp_fallbacks
-            );
-        }
+        progress.step(t + 1, wall, rec.cost.cooperation);
         summary.per_step.push(rec);
         summary.steps_done = t + 1;
     }
+    progress.finish();
     Ok(())
 }

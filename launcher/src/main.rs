@@ -18,6 +18,7 @@ enum Command {
     /// Run a scenario and record it in a run folder.
     Run {
         /// Scenario file (TOML).
+        #[arg(default_value = "scenarios/satellites.toml")]
         scenario: PathBuf,
         /// Run all agents as threads of this process with the plant in-process (default: one
         /// process per agent and one for the plant, over shared memory).
@@ -51,6 +52,22 @@ enum Command {
         /// Steps per mode.
         #[arg(long, default_value_t = 5)]
         steps: u32,
+    },
+    /// Draw the run's figures again from its recorded files.
+    Plot {
+        /// The run folder.
+        run: PathBuf,
+        /// Agent whose angle is subtracted in theta_rel.svg.
+        #[arg(long, default_value_t = 3)]
+        relative_to: u32,
+    },
+    /// Print the communication graph of every topology epoch.
+    Graph {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Also write Graphviz DOT here.
+        #[arg(long)]
+        dot: Option<PathBuf>,
     },
     /// Validate a scenario file and print its resolved form.
     Check {
@@ -95,17 +112,7 @@ fn run() -> anyhow::Result<()> {
                 ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;
                 run_processes(&s, &opts, stop)?
             };
-            let times: Vec<f64> = summary.per_step.iter().map(|r| r.wall_time_s).collect();
-            let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-            let last = summary.per_step.last();
-            println!(
-                "{} steps in {:.1} s ({mean:.2} s/step); final cooperation cost {:.6e}; QP fallbacks {}; results in {}",
-                summary.steps_done,
-                summary.wall_time_s,
-                last.map_or(f64::NAN, |r| r.cost.cooperation),
-                summary.qp_fallbacks,
-                dir.display()
-            );
+            print!("{}", dyncoop_launcher::report::end_of_run(&summary, &dir));
         }
         Command::Remove { run, agents } => {
             dyncoop_launcher::remote::remove(&run, &agents)?;
@@ -117,6 +124,19 @@ fn run() -> anyhow::Result<()> {
         Command::Bench { scenario, steps } => {
             let s = Scenario::load(&scenario)?;
             print!("{}", dyncoop_launcher::bench::compare_modes(&s, steps)?);
+        }
+        Command::Plot { run, relative_to } => {
+            for p in dyncoop_launcher::plot::plot_run(&run, relative_to)? {
+                println!("{}", p.display());
+            }
+        }
+        Command::Graph { scenario, dot } => {
+            let s = Scenario::load(&scenario)?;
+            print!("{}", dyncoop_launcher::report::graph_text(&s));
+            if let Some(path) = dot {
+                std::fs::write(&path, dyncoop_launcher::report::graph_dot(&s))
+                    .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+            }
         }
         Command::Check { scenario } => {
             let s = Scenario::load(&scenario)?;

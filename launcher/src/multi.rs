@@ -165,7 +165,47 @@ pub fn run_processes(
         serde_json::to_string_pretty(&summary).expect("summary serializes"),
     )
     .context("writing summary.json")?;
+    crate::draw_figures(s, &dir);
     outcome.map(|()| (summary, dir))
+}
+
+/// Follows `steps.jsonl` as the plant appends to it.
+struct Tail {
+    path: PathBuf,
+    offset: u64,
+    partial: String,
+    last: Option<StepRecord>,
+}
+
+impl Tail {
+    fn new(path: PathBuf) -> Self {
+        Self {
+            path,
+            offset: 0,
+            partial: String::new(),
+            last: None,
+        }
+    }
+
+    /// The newest complete record.
+    fn latest(&mut self) -> Option<StepRecord> {
+        use std::io::{Read, Seek, SeekFrom};
+        if let Ok(mut f) = std::fs::File::open(&self.path) {
+            let mut chunk = String::new();
+            if f.seek(SeekFrom::Start(self.offset)).is_ok() && f.read_to_string(&mut chunk).is_ok()
+            {
+                self.offset += chunk.len() as u64;
+                self.partial.push_str(&chunk);
+                while let Some(i) = self.partial.find('\n') {
+                    let line: String = self.partial.drain(..=i).collect();
+                    if let Ok(r) = serde_json::from_str(&line) {
+                        self.last = Some(r);
+                    }
+                }
+            }
+        }
+        self.last.clone()
+    }
 }
 
 fn read_steps(path: &Path) -> Vec<StepRecord> {
@@ -336,7 +376,8 @@ fn supervise_inner(
     let mut latest = 0u32;
     let mut announced: BTreeSet<u32> = BTreeSet::new();
     let mut removed_by_us: BTreeSet<AgentId> = BTreeSet::new();
-    let t0 = Instant::now();
+    let progress = crate::progress::Progress::new(steps, opts.progress);
+    let mut tail = Tail::new(dir.join("steps.jsonl"));
     loop {
         if stop.load(Ordering::SeqCst) {
             l.broadcast(latest, Control::Shutdown, &all)?;
@@ -348,16 +389,15 @@ fn supervise_inner(
             let Ok(m) = m else { continue };
             match m.payload {
                 Payload::Measurement(_) if peer == "plant" => {
-                    latest = m.header.step;
-                    if opts.progress {
-                        let rate = latest as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-                        let eta = if rate > 0.0 {
-                            (steps - latest) as f64 / rate
-                        } else {
-                            f64::NAN
-                        };
-                        eprintln!("step {latest}/{steps}  {rate:.3} steps/s  ETA {eta:.0} s");
+                    if m.header.step > latest {
+                        let last = tail.latest();
+                        progress.step(
+                            m.header.step,
+                            last.as_ref().map_or(0.0, |r| r.wall_time_s),
+                            last.as_ref().map_or(f64::NAN, |r| r.cost.cooperation),
+                        );
                     }
+                    latest = m.header.step;
                 }
                 Payload::Finished { steps, error } if peer == "plant" => {
                     finished = Some((steps, error))
@@ -367,6 +407,13 @@ fn supervise_inner(
             }
         }
         if let Some((_, error)) = finished {
+            let last = tail.latest();
+            progress.step(
+                steps,
+                last.as_ref().map_or(0.0, |r| r.wall_time_s),
+                last.as_ref().map_or(f64::NAN, |r| r.cost.cooperation),
+            );
+            progress.finish();
             l.broadcast(steps, Control::Shutdown, &all)?;
             if let Some(e) = error {
                 bail!("plant: {e}");

@@ -62,6 +62,38 @@ fn check_run(s: &Scenario, steps: u32) {
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     assert_eq!(json["per_step"].as_array().unwrap().len(), steps as usize);
     assert!(dir.join("scenario.toml").exists());
+    check_figures(&dir, s);
+}
+
+/// The figures are in the run folder, and `plot_run` redraws them from the CSV and the
+/// summary alone, one series per agent.
+fn check_figures(dir: &Path, s: &Scenario) {
+    let only = dir.join("replot");
+    std::fs::create_dir_all(&only).unwrap();
+    for f in ["trajectories.csv", "summary.json"] {
+        std::fs::copy(dir.join(f), only.join(f)).unwrap();
+    }
+    let files = dyncoop_launcher::plot::plot_run(&only, 3).unwrap();
+    assert_eq!(files.len(), 3);
+    for name in ["theta_rel.svg", "radius.svg", "cost.svg"] {
+        assert!(
+            dir.join(name).exists(),
+            "{name} missing from the run folder"
+        );
+        assert!(only.join(name).exists());
+    }
+    let theta = std::fs::read_to_string(only.join("theta_rel.svg")).unwrap();
+    let radius = std::fs::read_to_string(only.join("radius.svg")).unwrap();
+    for a in s.agent_ids() {
+        assert!(
+            theta.contains(&format!("θ{a} − θ3")),
+            "theta_rel.svg has no series for agent {a}"
+        );
+        assert!(
+            radius.contains(&format!("agent {a}")),
+            "radius.svg has no series for agent {a}"
+        );
+    }
 }
 
 fn tempdir(name: &str) -> std::path::PathBuf {
@@ -75,9 +107,9 @@ fn short_run_in_process_works() {
     check_run(&scenario("satellites_short.toml"), 3);
 }
 
-/// The acceptance run: the paper's scenario, 20 steps (about 10 minutes).
+/// The acceptance run: the paper's scenario, 20 steps (about 3 minutes).
 #[test]
-#[ignore = "long: the full N = 141 problem, ~30 s per step"]
+#[ignore = "long: the full N = 141 problem, ~10 s per step"]
 fn satellites_20_steps_in_process_works() {
     check_run(&scenario("satellites.toml"), 20);
 }
