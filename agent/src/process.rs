@@ -263,6 +263,7 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     let mut current: Option<(u32, SVector<f64, 4>, SolverState)> = None;
     let mut started = false;
     let mut deferred: Vec<Control> = Vec::new();
+    let parent = dyncoop_protocol::ipc::ParentWatch::new();
     loop {
         tr.pump();
         if let Some(c) = tr.controls.pop_front() {
@@ -318,7 +319,11 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
             solve(&mut solver, &mut tr, h.step, &x, &mut current, &hello)?;
             continue;
         }
-        tr.wait(deadline);
+        if parent.parent_gone() {
+            tracing::error!(agent = id, "the launcher is gone; stopping");
+            return Ok(());
+        }
+        tr.wait(deadline.min(Duration::from_secs(1)));
     }
 }
 

@@ -6,6 +6,7 @@ use std::time::Instant;
 
 /// Reports step completions.
 pub struct Progress {
+    enabled: bool,
     bar: Option<ProgressBar>,
     total: u32,
     every: u32,
@@ -26,6 +27,7 @@ impl Progress {
             b
         });
         Self {
+            enabled,
             bar,
             total,
             every: if enabled {
@@ -44,7 +46,7 @@ impl Progress {
             b.set_message(format!(
                 "last step {step_s:.2} s, cooperation {cooperation:.4e}"
             ));
-        } else if done.is_multiple_of(self.every) || done == self.total {
+        } else if self.enabled && (done.is_multiple_of(self.every) || done == self.total) {
             let rate = done as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
             let eta = (self.total - done) as f64 / rate.max(1e-12);
             println!("step {done}/{}  {rate:.3} steps/s  ETA {eta:.0} s  last step {step_s:.2} s  cooperation {cooperation:.4e}", self.total);

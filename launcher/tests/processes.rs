@@ -280,3 +280,37 @@ fn traffic_table_lists_graph_edges_works() {
     // Only graph neighbours talk on the data plane.
     assert!(!edge("agent-1", "agent-3", "Consensus"), "{table}");
 }
+
+#[test]
+fn children_of_a_killed_launcher_exit_works() {
+    let (file, dir) = light_scenario("orphans", 200, false);
+    let out = dir.join("run");
+    let mut child = launcher(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .spawn()
+    .unwrap();
+    wait_for_steps(&out, 2, &mut child);
+    let pids: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
+    child.kill().unwrap(); // SIGKILL: no chance to clean up
+    child.wait().unwrap();
+    let until = Instant::now() + Duration::from_secs(40);
+    for (name, pid) in pids.as_object().unwrap() {
+        let pid = pid.as_u64().unwrap().to_string();
+        while Path::new(&format!("/proc/{pid}")).exists()
+            && !std::fs::read_to_string(format!("/proc/{pid}/stat"))
+                .unwrap_or_default()
+                .contains(") Z ")
+        {
+            assert!(
+                Instant::now() < until,
+                "{name} (pid {pid}) still runs after its launcher was killed"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}

@@ -39,6 +39,9 @@ pub enum PlantProcessError {
         /// The timeout.
         timeout: Duration,
     },
+    /// The launcher that started the plant is gone.
+    #[error("the launcher is gone")]
+    LauncherGone,
     /// The launcher asked to stop.
     #[error("shut down by the launcher at step {0}")]
     Shutdown(u32),
@@ -96,6 +99,7 @@ pub fn run_plant(
         },
         payload,
     };
+    let parent = dyncoop_protocol::ipc::ParentWatch::new();
     ep.send(&msg(0, 0, Payload::Ready), &["launcher"])?;
     let mut st = State {
         epoch: 0,
@@ -117,6 +121,9 @@ pub fn run_plant(
         }
         if go {
             break;
+        }
+        if parent.parent_gone() {
+            return Err(PlantProcessError::LauncherGone);
         }
         ep.wait(Duration::from_secs(1));
     }
@@ -142,6 +149,9 @@ pub fn run_plant(
                     agents: vec![],
                     timeout: step_timeout,
                 });
+            }
+            if parent.parent_gone() {
+                return Err(PlantProcessError::LauncherGone);
             }
             ep.wait(Duration::from_millis(200));
         }
@@ -178,6 +188,9 @@ pub fn run_plant(
                     agents: missing,
                     timeout: step_timeout,
                 });
+            }
+            if parent.parent_gone() {
+                return Err(PlantProcessError::LauncherGone);
             }
             ep.wait(Duration::from_millis(500));
         }
