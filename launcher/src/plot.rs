@@ -303,10 +303,21 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
 pub fn plot_run(dir: &Path, relative_to: u32) -> anyhow::Result<Vec<PathBuf>> {
     let t = read_trajectories(dir)?;
     let spath = dir.join("summary.json");
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(&spath).with_context(|| format!("reading {}", spath.display()))?,
-    )
-    .with_context(|| format!("{} is malformed", spath.display()))?;
+    let summary: serde_json::Value = if spath.exists() {
+        let text = std::fs::read_to_string(&spath)
+            .with_context(|| format!("reading {}", spath.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is malformed", spath.display()))?
+    } else {
+        // A run still going (or killed) has no summary yet; its per-step records do.
+        let lines = std::fs::read_to_string(dir.join("steps.jsonl")).with_context(|| {
+            format!("{} has neither summary.json nor steps.jsonl", dir.display())
+        })?;
+        let per_step: Vec<serde_json::Value> = lines
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
+        serde_json::json!({ "events": [], "per_step": per_step })
+    };
     let figures = satellite_figures(&t, &summary, relative_to)?;
     figures.iter().map(|f| draw(f, dir)).collect()
 }
