@@ -8,7 +8,7 @@ use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::{
     now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload,
-    Scenario, StepStats, PROTOCOL_VERSION,
+    Scenario, PROTOCOL_VERSION,
 };
 use nalgebra::SVector;
 use std::collections::{HashMap, VecDeque};
@@ -385,14 +385,7 @@ fn solve(
                 cooperation_output: r.w
                     [solver.layout().yt()..solver.layout().yt() + solver.layout().y_len()]
                     .to_vec(),
-                stats: StepStats {
-                    cost: r.cost,
-                    qp_solves: r.qp_solves,
-                    qp_fallbacks: r.qp_fallbacks,
-                    dropped_curvature: r.dropped_curvature,
-                    wall_time: r.wall_time,
-                    wait_time: r.wait_time,
-                },
+                stats: r.stats(),
             };
             tr.endpoint().send(
                 &hello(step, solver.epoch(), Payload::Actuation(act)),

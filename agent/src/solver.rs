@@ -71,6 +71,20 @@ pub struct SolverState {
     omit_change_once: bool,
 }
 
+impl StepReport {
+    /// The figures an agent reports with its actuation.
+    pub fn stats(&self) -> dyncoop_protocol::StepStats {
+        dyncoop_protocol::StepStats {
+            cost: self.cost,
+            qp_solves: self.qp_solves,
+            qp_fallbacks: self.qp_fallbacks,
+            dropped_curvature: self.dropped_curvature,
+            wall_time: self.wall_time,
+            wait_time: self.wait_time,
+        }
+    }
+}
+
 /// The solver state one agent keeps across steps.
 pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     id: AgentId,

@@ -15,10 +15,8 @@ use anyhow::Context;
 use dyncoop_agent::setup::SatelliteSetup;
 use dyncoop_agent::solver::AgentSolver;
 use dyncoop_agent::team::Team;
-use dyncoop_dynamics::{Dynamics, Satellite};
+use dyncoop_dynamics::Satellite;
 use dyncoop_plant_sim::record::{record_step, AgentStep};
-use dyncoop_plant_sim::{Plant, TrajectoryWriter};
-use dyncoop_protocol::StepStats;
 use dyncoop_protocol::{AgentId, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet};
@@ -65,18 +63,7 @@ pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summar
     std::fs::write(dir.join("scenario.toml"), s.to_toml())
         .context("writing the resolved scenario")?;
     let steps = opts.steps.unwrap_or(s.steps).min(s.steps);
-    let mut summary = Summary {
-        scenario: s.name.clone(),
-        mode: "in-process".into(),
-        steps_requested: steps,
-        steps_done: 0,
-        wall_time_s: 0.0,
-        qp_fallbacks: 0,
-        error: None,
-        events: Vec::new(),
-        failures: Vec::new(),
-        per_step: Vec::new(),
-    };
+    let mut summary = Summary::new(&s.name, "in-process", steps);
     let started = Instant::now();
     let result = closed_loop(s, steps, &dir, opts, &mut summary);
     summary.wall_time_s = started.elapsed().as_secs_f64();
@@ -118,20 +105,7 @@ fn closed_loop(
         })
         .collect();
     let mut team = Team::new(solvers, deadline);
-    let mut plant = Plant::new(
-        setup.plant.model,
-        setup.plant.h,
-        setup.plant.integrator,
-        setup.plant.substeps,
-        s.agents
-            .iter()
-            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
-    );
-    let mut csv = TrajectoryWriter::create(
-        &dir.join("trajectories.csv"),
-        &Satellite::STATE_NAMES,
-        &Satellite::INPUT_NAMES,
-    )?;
+    let (mut plant, mut csv) = dyncoop_plant_sim::satellite_plant(s, &setup, dir)?;
     let scaling = setup.model.scaling;
     let (c, mut epoch) = (&s.constraints, 0u32);
     let progress = progress::Progress::new(steps, opts.progress);
@@ -169,14 +143,7 @@ fn closed_loop(
         let mut contrib = BTreeMap::new();
         for (id, r) in team.ids().into_iter().zip(&reports) {
             let u = scaling.input_to_si(&SVector::<f64, 2>::from_column_slice(&r.u0));
-            let stats = StepStats {
-                cost: r.cost,
-                qp_solves: r.qp_solves,
-                qp_fallbacks: r.qp_fallbacks,
-                dropped_curvature: r.dropped_curvature,
-                wall_time: r.wall_time,
-                wait_time: r.wait_time,
-            };
+            let stats = r.stats();
             contrib.insert(
                 id,
                 AgentStep {

@@ -228,18 +228,7 @@ fn supervise(
     stop: &AtomicBool,
 ) -> (Summary, anyhow::Result<()>) {
     let started = Instant::now();
-    let mut summary = Summary {
-        scenario: s.name.clone(),
-        mode: "processes".into(),
-        steps_requested: steps,
-        steps_done: 0,
-        wall_time_s: 0.0,
-        qp_fallbacks: 0,
-        error: None,
-        events: Vec::new(),
-        failures: Vec::new(),
-        per_step: Vec::new(),
-    };
+    let mut summary = Summary::new(&s.name, "processes", steps);
     let mut children: BTreeMap<String, Child> = BTreeMap::new();
     let r = supervise_inner(
         s,

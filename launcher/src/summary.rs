@@ -54,3 +54,21 @@ pub struct Summary {
     /// Per step.
     pub per_step: Vec<StepRecord>,
 }
+
+impl Summary {
+    /// An empty summary of a run of `steps` steps of scenario `name` in `mode`.
+    pub fn new(name: &str, mode: &str, steps: u32) -> Self {
+        Self {
+            scenario: name.into(),
+            mode: mode.into(),
+            steps_requested: steps,
+            steps_done: 0,
+            wall_time_s: 0.0,
+            qp_fallbacks: 0,
+            error: None,
+            events: Vec::new(),
+            failures: Vec::new(),
+            per_step: Vec::new(),
+        }
+    }
+}

@@ -89,6 +89,31 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Plant<M, NX, NU> {
     }
 }
 
+/// The satellite plant of a scenario at its initial states, and its `trajectories.csv`.
+pub fn satellite_plant(
+    scenario: &dyncoop_protocol::Scenario,
+    setup: &dyncoop_agent::setup::SatelliteSetup,
+    dir: &Path,
+) -> Result<(Plant<dyncoop_dynamics::Satellite, 4, 2>, TrajectoryWriter), PlantError> {
+    use dyncoop_dynamics::Satellite;
+    let plant = Plant::new(
+        setup.plant.model,
+        setup.plant.h,
+        setup.plant.integrator,
+        setup.plant.substeps,
+        scenario
+            .agents
+            .iter()
+            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
+    );
+    let csv = TrajectoryWriter::create(
+        &dir.join("trajectories.csv"),
+        &Satellite::STATE_NAMES,
+        &Satellite::INPUT_NAMES,
+    )?;
+    Ok((plant, csv))
+}
+
 /// `trajectories.csv`: `step,agent,<states>,<inputs>`, one row per live agent per step,
 /// the state at the step and the input applied during it. Flushed after every step.
 pub struct TrajectoryWriter {

@@ -2,10 +2,10 @@
 //! and records every step to disk as it goes (`trajectories.csv`, `steps.jsonl`).
 
 use crate::record::{record_step, AgentStep};
-use crate::{Plant, PlantError, TrajectoryWriter};
+use crate::{Plant, PlantError};
 use dyncoop_agent::process::agent_name;
 use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_dynamics::{Dynamics, Satellite};
+use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::{
     now_us, Actuation, AgentId, Control, Header, Measurement, Message, Payload, Scenario,
@@ -70,21 +70,7 @@ pub fn run_plant(
         ep.connect(&agent_name(a))?;
     }
     let setup = SatelliteSetup::from_scenario(scenario);
-    let mut plant = Plant::new(
-        setup.plant.model,
-        setup.plant.h,
-        setup.plant.integrator,
-        setup.plant.substeps,
-        scenario
-            .agents
-            .iter()
-            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
-    );
-    let mut csv = TrajectoryWriter::create(
-        &dir.join("trajectories.csv"),
-        &Satellite::STATE_NAMES,
-        &Satellite::INPUT_NAMES,
-    )?;
+    let (mut plant, mut csv) = crate::satellite_plant(scenario, &setup, dir)?;
     let mut jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
     let msg = |step: u32, epoch: u32, payload: Payload| Message {
         header: Header {
