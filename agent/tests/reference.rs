@@ -1,0 +1,125 @@
+//! Numbers of the authors' formulation (their units: Mm, Mm/s, MN), recomputed from their
+//! definitions: the sampled model, the reference orbit, and the cost at the t = 0 warm start.
+
+use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_agent::solver::AgentSolver;
+use dyncoop_protocol::Scenario;
+use nalgebra::SVector;
+use std::collections::BTreeSet;
+use std::sync::Arc;
+
+fn scenario() -> Scenario {
+    Scenario::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/satellites.toml"),
+    )
+    .unwrap()
+}
+
+/// One RK4 step of h = 120 s from the reference orbit, in the authors' units. Our model
+/// integrates in SI and converts, so agreement to ~1e-12 relative shows the scaling is theirs.
+#[test]
+fn sampled_model_matches_reference_units_works() {
+    let setup = SatelliteSetup::from_scenario(&scenario());
+    assert!((setup.r_ref / 1e6 - 6.84823395327398).abs() < 1e-12);
+    let w0 = 1.114039948081487e-3;
+    let x = SVector::from([0.0, 0.0, 0.0, w0]);
+    let cases: [([f64; 2], [f64; 4]); 2] = [
+        (
+            [2.37e-7, 0.0],
+            [
+                8.519293251541e-6,
+                0.133684682734086,
+                1.41776442905e-7,
+                1.1140371763259e-3,
+            ],
+        ),
+        (
+            [0.0, 2.37e-7],
+            [
+                7.604026502252e-7,
+                0.133686032216427,
+                1.89817819279e-8,
+                1.1140604651573e-3,
+            ],
+        ),
+    ];
+    for (u, want) in cases {
+        let got = setup.model.step(&x, &SVector::from(u));
+        for k in 0..4 {
+            let scale = want[k].abs().max(1e-12);
+            assert!(
+                (got[k] - want[k]).abs() <= 1e-9 * scale,
+                "u {u:?}, component {k}: {} vs {}",
+                got[k],
+                want[k]
+            );
+        }
+    }
+}
+
+/// At the t = 0 warm start (coasting, reference = first period of it, copies equal to the
+/// owners' outputs) the authors' cost is tracking ≈ 0, change 0 and cooperation
+/// 0.5 Σ_i |N_i|² · 47 · (20°)² = 40.08765244393084.
+#[test]
+fn warm_start_cost_matches_reference_works() {
+    let s = scenario();
+    let setup = SatelliteSetup::from_scenario(&s);
+    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
+    let topo = s.topology(&alive);
+    let solvers: Vec<AgentSolver<_, 4, 2>> = s
+        .agents
+        .iter()
+        .map(|a| {
+            AgentSolver::new(
+                a.id,
+                0,
+                setup.model,
+                setup.spec.clone(),
+                Arc::new(setup.coop),
+                setup.settings,
+                &topo,
+            )
+        })
+        .collect();
+    let x0: Vec<SVector<f64, 4>> = s
+        .agents
+        .iter()
+        .map(|a| {
+            setup
+                .model
+                .scaling
+                .state_from_si(&SVector::from_column_slice(&a.x0))
+        })
+        .collect();
+    let mut cands: Vec<Vec<f64>> = solvers
+        .iter()
+        .zip(&x0)
+        .map(|(v, x)| v.candidate(x))
+        .collect();
+    for i in 0..solvers.len() {
+        let lay = solvers[i].layout().clone();
+        for &(j, start) in &lay.copies {
+            let o = (j - 1) as usize;
+            let ol = solvers[o].layout();
+            let src = cands[o][ol.yt()..ol.yt() + ol.y_len()].to_vec();
+            cands[i][start..start + lay.y_len()].copy_from_slice(&src);
+        }
+    }
+    let mut total = [0.0; 3];
+    for (i, v) in solvers.iter().enumerate() {
+        let c = v.nlp(&x0[i]).cost_parts(&cands[i]);
+        for k in 0..3 {
+            total[k] += c[k];
+        }
+    }
+    // Not exactly 0: the file's initial states are printed to 15 digits, so the coasting
+    // prediction drifts from the periodic reference by ~3e-8 rad over three periods
+    // (observed 1.5e-11).
+    assert!(total[0].abs() < 1e-9, "tracking {}", total[0]);
+    assert_eq!(total[2], 0.0);
+    assert!(
+        (total[1] - 40.08765244393084).abs() < 1e-9,
+        "cooperation {}",
+        total[1]
+    );
+}
