@@ -314,3 +314,18 @@ fn children_of_a_killed_launcher_exit_works() {
         }
     }
 }
+
+/// The acceptance check on the file itself (40 steps each way, about three minutes).
+#[test]
+#[ignore = "long: scenarios/satellites_short.toml in full, both modes"]
+fn satellites_short_file_is_bit_identical_works() {
+    let dir = std::env::temp_dir().join(format!("dyncoop-proc-short-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = root().join("scenarios/satellites_short.toml");
+    run(&file, &dir.join("mp"), &[]);
+    run(&file, &dir.join("ip"), &["--in-process"]);
+    assert!(
+        std::fs::read(dir.join("mp/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("ip/trajectories.csv")).unwrap()
+    );
+}
