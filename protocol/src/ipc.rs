@@ -272,6 +272,8 @@ impl Endpoint {
         let mut woken = false;
         match self.listener.timed_wait(|_| woken = true, timeout) {
             Ok(_) => {}
+            // A signal (Ctrl-C) interrupts the wait; the caller's loop handles it.
+            Err(e) if format!("{e:?}").contains("Interrupt") => woken = true,
             Err(e) => tracing::warn!(error = ?e, "event wait failed"),
         }
         // Consume everything pending so the next wait blocks again.
