@@ -1,10 +1,13 @@
 //! From a scenario file to the solver's pieces, in the solver's internal units.
 
 use crate::problem::{Constellation, MpcSpec};
-use crate::solver::SolverSettings;
+use crate::solver::{AgentSolver, SolverSettings};
 use dyncoop_dynamics::{Integrator, Sampled, Satellite, Scaling};
 use dyncoop_protocol::scenario::{IntegratorKind, ModelSpec, Scenario, TaskSpec};
+use nalgebra::SVector;
+use std::collections::BTreeSet;
 use std::f64::consts::PI;
+use std::sync::Arc;
 
 /// Internal unit of orbital radius offset and radial speed: the authors' megametre.
 pub const MEGA: f64 = 1e6;
@@ -115,4 +118,64 @@ impl SatelliteSetup {
             r_ref,
         }
     }
+}
+
+impl SatelliteSetup {
+    /// One solver per agent of the scenario (file order), in its initial topology.
+    pub fn solvers(&self, s: &Scenario, run: u64) -> Vec<AgentSolver<Satellite, 4, 2>> {
+        let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
+        let topo = s.topology(&alive);
+        s.agents
+            .iter()
+            .map(|a| {
+                AgentSolver::new(
+                    a.id,
+                    run,
+                    self.model,
+                    self.spec.clone(),
+                    Arc::new(self.coop),
+                    self.settings,
+                    &topo,
+                )
+            })
+            .collect()
+    }
+
+    /// The agents' initial states in the solver's units (file order).
+    pub fn initial_states(&self, s: &Scenario) -> Vec<SVector<f64, 4>> {
+        s.agents
+            .iter()
+            .map(|a| {
+                self.model
+                    .scaling
+                    .state_from_si(&SVector::from_column_slice(&a.x0))
+            })
+            .collect()
+    }
+}
+
+/// Every agent's candidate for the coming step with its copies set to the owners'
+/// candidate outputs — what the plan exchange produces (for the oracle, tests, benchmarks).
+pub fn synced_candidates(
+    solvers: &[AgentSolver<Satellite, 4, 2>],
+    x0: &[SVector<f64, 4>],
+) -> Vec<Vec<f64>> {
+    let mut cands: Vec<Vec<f64>> = solvers
+        .iter()
+        .zip(x0)
+        .map(|(v, x)| v.candidate(x))
+        .collect();
+    for i in 0..solvers.len() {
+        let lay = solvers[i].layout().clone();
+        for &(j, start) in &lay.copies {
+            let o = solvers
+                .iter()
+                .position(|v| v.id() == j)
+                .expect("neighbour in the team");
+            let ol = solvers[o].layout();
+            let src = cands[o][ol.yt()..ol.yt() + ol.y_len()].to_vec();
+            cands[i][start..start + lay.y_len()].copy_from_slice(&src);
+        }
+    }
+    cands
 }

@@ -4,14 +4,10 @@
 
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
-use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_agent::solver::AgentSolver;
+use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::Scenario;
-use nalgebra::SVector;
-use std::collections::BTreeSet;
-use std::sync::Arc;
 use std::time::Duration;
 
 /// The paper's scenario with `agents` satellites, horizon = period = `period` (sampling
@@ -48,52 +44,12 @@ struct Outcome {
 
 fn compare(s: &Scenario) -> Outcome {
     let setup = SatelliteSetup::from_scenario(s);
-    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
-    let topo = s.topology(&alive);
-    let make = || -> Vec<AgentSolver<Satellite, 4, 2>> {
-        s.agents
-            .iter()
-            .map(|a| {
-                AgentSolver::new(
-                    a.id,
-                    1,
-                    setup.model,
-                    setup.spec.clone(),
-                    Arc::new(setup.coop),
-                    setup.settings,
-                    &topo,
-                )
-            })
-            .collect()
-    };
-    let x0: Vec<SVector<f64, 4>> = s
-        .agents
-        .iter()
-        .map(|a| {
-            setup
-                .model
-                .scaling
-                .state_from_si(&SVector::from_column_slice(&a.x0))
-        })
-        .collect();
+    let x0 = setup.initial_states(s);
 
     // Centralized: the same candidates with copies synchronized to the owners' outputs.
-    let solvers = make();
+    let solvers = setup.solvers(s, 1);
     let nlps: Vec<_> = solvers.iter().zip(&x0).map(|(sv, x)| sv.nlp(x)).collect();
-    let mut cands: Vec<Vec<f64>> = solvers
-        .iter()
-        .zip(&x0)
-        .map(|(sv, x)| sv.candidate(x))
-        .collect();
-    for i in 0..solvers.len() {
-        let lay = solvers[i].layout().clone();
-        for &(j, start) in &lay.copies {
-            let o = solvers.iter().position(|v| v.id() == j).unwrap();
-            let ol = solvers[o].layout();
-            let src = cands[o][ol.yt()..ol.yt() + ol.y_len()].to_vec();
-            cands[i][start..start + lay.y_len()].copy_from_slice(&src);
-        }
-    }
+    let cands = synced_candidates(&solvers, &x0);
     let m_eq = nlps[0].m_eq();
     let mut oracle: Vec<OracleAgent<'_, Satellite, 4, 2>> = solvers
         .iter()
@@ -113,7 +69,7 @@ fn compare(s: &Scenario) -> Outcome {
         "centralized QPs: {statuses:?}"
     );
 
-    let mut team = Team::new(make(), Duration::from_secs(120));
+    let mut team = Team::new(setup.solvers(s, 1), Duration::from_secs(120));
     let reports = team.step(0, &x0).unwrap();
     // Per block: (max abs difference, max magnitude).
     let mut blocks = std::collections::BTreeMap::<&str, (f64, f64)>::new();

@@ -1,12 +1,9 @@
 //! Numbers of the authors' formulation (their units: Mm, Mm/s, MN), recomputed from their
 //! definitions: the sampled model, the reference orbit, and the cost at the t = 0 warm start.
 
-use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_agent::solver::AgentSolver;
+use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
 use dyncoop_protocol::Scenario;
 use nalgebra::SVector;
-use std::collections::BTreeSet;
-use std::sync::Arc;
 
 fn scenario() -> Scenario {
     Scenario::load(
@@ -64,47 +61,9 @@ fn sampled_model_matches_reference_units_works() {
 fn warm_start_cost_matches_reference_works() {
     let s = scenario();
     let setup = SatelliteSetup::from_scenario(&s);
-    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
-    let topo = s.topology(&alive);
-    let solvers: Vec<AgentSolver<_, 4, 2>> = s
-        .agents
-        .iter()
-        .map(|a| {
-            AgentSolver::new(
-                a.id,
-                0,
-                setup.model,
-                setup.spec.clone(),
-                Arc::new(setup.coop),
-                setup.settings,
-                &topo,
-            )
-        })
-        .collect();
-    let x0: Vec<SVector<f64, 4>> = s
-        .agents
-        .iter()
-        .map(|a| {
-            setup
-                .model
-                .scaling
-                .state_from_si(&SVector::from_column_slice(&a.x0))
-        })
-        .collect();
-    let mut cands: Vec<Vec<f64>> = solvers
-        .iter()
-        .zip(&x0)
-        .map(|(v, x)| v.candidate(x))
-        .collect();
-    for i in 0..solvers.len() {
-        let lay = solvers[i].layout().clone();
-        for &(j, start) in &lay.copies {
-            let o = (j - 1) as usize;
-            let ol = solvers[o].layout();
-            let src = cands[o][ol.yt()..ol.yt() + ol.y_len()].to_vec();
-            cands[i][start..start + lay.y_len()].copy_from_slice(&src);
-        }
-    }
+    let solvers = setup.solvers(&s, 0);
+    let x0 = setup.initial_states(&s);
+    let cands = synced_candidates(&solvers, &x0);
     let mut total = [0.0; 3];
     for (i, v) in solvers.iter().enumerate() {
         let c = v.nlp(&x0[i]).cost_parts(&cands[i]);

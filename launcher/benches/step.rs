@@ -9,15 +9,13 @@
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::qp::{ClarabelQp, QpBackend};
-use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_agent::solver::{outer_qp, AgentSolver};
+use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
+use dyncoop_agent::solver::outer_qp;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::Scenario;
 use nalgebra::SVector;
-use std::collections::BTreeSet;
 use std::path::Path;
-use std::sync::Arc;
 use std::time::Duration;
 
 fn scenario(name: &str) -> Scenario {
@@ -31,34 +29,10 @@ fn scenario(name: &str) -> Scenario {
 
 fn team(s: &Scenario) -> (Team<Satellite, 4, 2>, Vec<SVector<f64, 4>>) {
     let setup = SatelliteSetup::from_scenario(s);
-    let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
-    let topo = s.topology(&alive);
-    let solvers = s
-        .agents
-        .iter()
-        .map(|a| {
-            AgentSolver::new(
-                a.id,
-                0,
-                setup.model,
-                setup.spec.clone(),
-                Arc::new(setup.coop),
-                setup.settings,
-                &topo,
-            )
-        })
-        .collect();
-    let x0 = s
-        .agents
-        .iter()
-        .map(|a| {
-            setup
-                .model
-                .scaling
-                .state_from_si(&SVector::from_column_slice(&a.x0))
-        })
-        .collect();
-    (Team::new(solvers, Duration::from_secs(300)), x0)
+    (
+        Team::new(setup.solvers(s, 0), Duration::from_secs(300)),
+        setup.initial_states(s),
+    )
 }
 
 fn local_qp(c: &mut Criterion) {
@@ -67,14 +41,8 @@ fn local_qp(c: &mut Criterion) {
     let agent = &team.solvers[2];
     let x = x0[2];
     let nlp = agent.nlp(&x);
-    let mut w = agent.candidate(&x);
     // Copies at the neighbours' candidate outputs, as after the plan exchange.
-    for &(j, start) in &agent.layout().copies {
-        let o = &team.solvers[(j - 1) as usize];
-        let cand = o.candidate(&x0[(j - 1) as usize]);
-        let len = agent.layout().y_len();
-        w[start..start + len].copy_from_slice(&cand[o.layout().yt()..o.layout().yt() + len]);
-    }
+    let w = synced_candidates(&team.solvers, &x0).swap_remove(2);
     let lambda = vec![0.0; nlp.m_eq()];
     let (data, _) = outer_qp(
         &nlp,

@@ -13,15 +13,12 @@ pub mod traffic;
 
 use anyhow::Context;
 use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_agent::solver::AgentSolver;
 use dyncoop_agent::team::Team;
-use dyncoop_dynamics::Satellite;
 use dyncoop_plant_sim::record::{record_step, AgentStep};
 use dyncoop_protocol::{AgentId, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 use summary::{EventRecord, Summary};
 
@@ -87,23 +84,7 @@ fn closed_loop(
     let setup = SatelliteSetup::from_scenario(s);
     let deadline = Duration::from_secs_f64(s.runtime.deadline_s);
     let mut alive: BTreeSet<AgentId> = s.agent_ids().into_iter().collect();
-    let topo = s.topology(&alive);
-    let run_id = 0;
-    let solvers: Vec<AgentSolver<Satellite, 4, 2>> = s
-        .agents
-        .iter()
-        .map(|a| {
-            AgentSolver::new(
-                a.id,
-                run_id,
-                setup.model,
-                setup.spec.clone(),
-                Arc::new(setup.coop),
-                setup.settings,
-                &topo,
-            )
-        })
-        .collect();
+    let solvers = setup.solvers(s, 0);
     let mut team = Team::new(solvers, deadline);
     let (mut plant, mut csv) = dyncoop_plant_sim::satellite_plant(s, &setup, dir)?;
     let scaling = setup.model.scaling;
