@@ -217,17 +217,18 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             self.spec.p(),
             &neighbours,
         );
-        let own = self.layout.yt();
-        let own_len = own; // everything before the copies is the agent's own variables
+        // The agent's own variables (everything up to the end of its output block) keep
+        // their place; only the neighbour copies after them are re-laid out.
+        let (yt, ylen) = (self.layout.yt(), layout.y_len());
+        let own_end = yt + ylen;
         let mut gamma = vec![0.0; layout.n];
         let mut prev = self.prev.as_ref().map(|_| vec![0.0; layout.n]);
-        let ylen = layout.y_len();
-        gamma[..own_len + ylen].copy_from_slice(&self.gamma[..own_len + ylen]);
+        gamma[..own_end].copy_from_slice(&self.gamma[..own_end]);
         if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
-            p[..own_len + ylen].copy_from_slice(&old[..own_len + ylen]);
+            p[..own_end].copy_from_slice(&old[..own_end]);
         }
         if self.holders.get(&self.id) != new_holders.get(&self.id) {
-            gamma[own..own + ylen].iter_mut().for_each(|g| *g = 0.0);
+            gamma[yt..own_end].iter_mut().for_each(|g| *g = 0.0);
         }
         for &(j, start) in &layout.copies {
             if let Some(old_start) = self.layout.copy(j) {
