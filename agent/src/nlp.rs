@@ -252,11 +252,12 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             let lam = &lambda[row0..row0 + NX];
             for (ia, &(a, ca)) in cols.iter().enumerate() {
                 for &(bb, cb) in &cols[ia..] {
-                    let (xh, uh) = seeded_hyper(&x, &u, a, bb);
-                    let d = self.model.step(&xh, &uh);
+                    // With zero multipliers (t = 0) the curvature is zero: skip the AD pass.
                     let val: f64 = if multipliers_zero {
                         0.0
                     } else {
+                        let (xh, uh) = seeded_hyper(&x, &u, a, bb);
+                        let d = self.model.step(&xh, &uh);
                         -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>()
                     };
                     // Pattern is kept even when zero so the QP structure stays fixed.

@@ -7,8 +7,7 @@ use crate::transport::{Transport, TransportError};
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::{
-    now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload,
-    Scenario, PROTOCOL_VERSION,
+    now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload, Scenario,
 };
 use nalgebra::SVector;
 use std::collections::{HashMap, VecDeque};
@@ -189,14 +188,7 @@ impl Transport for IpcTransport {
                 if let Some(m) = self.pending.remove(&key) {
                     return Ok(m);
                 }
-                return Err(TransportError::Timeout {
-                    from: key.sender,
-                    kind: key.kind,
-                    step: key.step,
-                    outer: key.outer,
-                    inner: key.inner,
-                    deadline: self.deadline,
-                });
+                return Err(TransportError::timeout(&key, self.deadline));
             }
         }
     }
@@ -244,19 +236,8 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     let deadline = Duration::from_secs_f64(scenario.runtime.deadline_s);
     let mut tr = IpcTransport::new(ep, id, run, deadline);
     tr.set_topology(0, &solver.layout().neighbours());
-    let hello = |step: u32, epoch: u32, payload: Payload| Message {
-        header: Header {
-            version: PROTOCOL_VERSION,
-            run,
-            sender: id,
-            epoch,
-            step,
-            outer: 0,
-            inner: 0,
-            sent_at_us: now_us(),
-        },
-        payload,
-    };
+    let hello =
+        |step: u32, epoch: u32, payload: Payload| Message::control(run, id, epoch, step, payload);
     tr.endpoint()
         .send(&hello(0, 0, Payload::Ready), &["launcher"])?;
     // The step being solved: its measurement and the solver state at its start.

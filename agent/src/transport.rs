@@ -37,6 +37,20 @@ pub enum TransportError {
     Failed(String),
 }
 
+impl TransportError {
+    /// The wait for `key` passed `deadline`.
+    pub fn timeout(key: &Key, deadline: Duration) -> Self {
+        TransportError::Timeout {
+            from: key.sender,
+            kind: key.kind,
+            step: key.step,
+            outer: key.outer,
+            inner: key.inner,
+            deadline,
+        }
+    }
+}
+
 /// Point-to-point messages between graph neighbours.
 pub trait Transport {
     /// Send `msg` to agent `to`.
@@ -89,14 +103,7 @@ impl Transport for InProcess {
                     self.pending.insert(m.key(), m);
                 }
                 Err(RecvTimeoutError::Timeout) => {
-                    return Err(TransportError::Timeout {
-                        from: key.sender,
-                        kind: key.kind,
-                        step: key.step,
-                        outer: key.outer,
-                        inner: key.inner,
-                        deadline: self.deadline,
-                    })
+                    return Err(TransportError::timeout(&key, self.deadline))
                 }
                 Err(RecvTimeoutError::Disconnected) => {
                     return Err(TransportError::PeerGone(key.sender))

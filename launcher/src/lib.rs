@@ -35,6 +35,33 @@ pub struct RunOptions {
 
 pub use multi::run_processes;
 
+/// Create the run folder with the resolved scenario; returns it and the steps to run.
+pub(crate) fn prepare_run(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(PathBuf, u32)> {
+    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
+    std::fs::create_dir_all(&dir)
+        .with_context(|| format!("creating run folder {}", dir.display()))?;
+    std::fs::write(dir.join("scenario.toml"), s.to_toml())
+        .context("writing the resolved scenario")?;
+    Ok((dir, opts.steps.unwrap_or(s.steps).min(s.steps)))
+}
+
+/// Record how the run ended, write `summary.json` and draw the figures. The summary is
+/// written whatever happened: what was recorded is never lost.
+pub(crate) fn finish_run(
+    s: &Scenario,
+    dir: &Path,
+    summary: &mut Summary,
+    outcome: &anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    if let Err(e) = outcome {
+        summary.error = Some(format!("{e:#}"));
+    }
+    let json = serde_json::to_string_pretty(summary).expect("summary serializes");
+    std::fs::write(dir.join("summary.json"), json).context("writing summary.json")?;
+    draw_figures(s, dir);
+    Ok(())
+}
+
 /// Draw the run's figures; a plotting failure is reported, never fatal to the run.
 pub fn draw_figures(s: &Scenario, dir: &Path) {
     let ids = s.agent_ids();
@@ -54,23 +81,12 @@ pub fn default_run_dir(s: &Scenario) -> PathBuf {
 /// thread. Writes `scenario.toml`, `trajectories.csv` (step by step) and `summary.json`
 /// into the run folder, and returns the summary and the folder.
 pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summary, PathBuf)> {
-    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
-    std::fs::create_dir_all(&dir)
-        .with_context(|| format!("creating run folder {}", dir.display()))?;
-    std::fs::write(dir.join("scenario.toml"), s.to_toml())
-        .context("writing the resolved scenario")?;
-    let steps = opts.steps.unwrap_or(s.steps).min(s.steps);
+    let (dir, steps) = prepare_run(s, opts)?;
     let mut summary = Summary::new(&s.name, "in-process", steps);
     let started = Instant::now();
     let result = closed_loop(s, steps, &dir, opts, &mut summary);
     summary.wall_time_s = started.elapsed().as_secs_f64();
-    if let Err(e) = &result {
-        summary.error = Some(format!("{e:#}"));
-    }
-    // The summary is written whatever happened: what was recorded is never lost.
-    let json = serde_json::to_string_pretty(&summary).expect("summary serializes");
-    std::fs::write(dir.join("summary.json"), json).context("writing summary.json")?;
-    draw_figures(s, &dir);
+    finish_run(s, &dir, &mut summary, &result)?;
     result.map(|()| (summary, dir))
 }
 

@@ -1,13 +1,11 @@
 //! The multi-process runtime: one plant process and one process per agent, over iceoryx2.
 
 use crate::summary::{EventRecord, FailureRecord, StepRecord, Summary};
-use crate::{default_run_dir, RunOptions};
+use crate::RunOptions;
 use anyhow::{bail, Context};
 use dyncoop_agent::process::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::{
-    now_us, AgentId, Control, Header, Message, Payload, Scenario, PROTOCOL_VERSION,
-};
+use dyncoop_protocol::{now_us, AgentId, Control, Message, Payload, Scenario};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -62,19 +60,7 @@ struct Launch {
 
 impl Launch {
     fn msg(&self, step: u32, payload: Payload) -> Message {
-        Message {
-            header: Header {
-                version: PROTOCOL_VERSION,
-                run: self.run,
-                sender: 0,
-                epoch: self.epoch,
-                step,
-                outer: 0,
-                inner: 0,
-                sent_at_us: now_us(),
-            },
-            payload,
-        }
+        Message::control(self.run, 0, self.epoch, step, payload)
     }
 
     fn broadcast(&mut self, step: u32, c: Control, all: &[AgentId]) -> anyhow::Result<()> {
@@ -126,12 +112,7 @@ pub fn run_processes(
     opts: &RunOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<(Summary, PathBuf)> {
-    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
-    std::fs::create_dir_all(&dir)
-        .with_context(|| format!("creating run folder {}", dir.display()))?;
-    std::fs::write(dir.join("scenario.toml"), s.to_toml())
-        .context("writing the resolved scenario")?;
-    let steps = opts.steps.unwrap_or(s.steps).min(s.steps);
+    let (dir, steps) = crate::prepare_run(s, opts)?;
     let run = {
         use std::hash::{Hash, Hasher};
         let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -150,22 +131,22 @@ pub fn run_processes(
     }
     let ns = RunNamespace::for_run(run);
     ns.remove_all();
-    let result = supervise(s, &dir, steps, run, &ns, opts, &stop);
+    let result = supervise(&Ctx {
+        s,
+        dir: &dir,
+        steps,
+        run,
+        ns: &ns,
+        opts,
+        stop: &stop,
+    });
     ns.remove_all();
     let (mut summary, outcome) = result;
     // Whatever happened, the plant's per-step records become the summary.
     summary.per_step = read_steps(&dir.join("steps.jsonl"));
     summary.steps_done = summary.per_step.len() as u32;
     summary.qp_fallbacks = summary.per_step.iter().map(|r| r.qp_fallbacks as u64).sum();
-    if let Err(e) = &outcome {
-        summary.error = Some(format!("{e:#}"));
-    }
-    std::fs::write(
-        dir.join("summary.json"),
-        serde_json::to_string_pretty(&summary).expect("summary serializes"),
-    )
-    .context("writing summary.json")?;
-    crate::draw_figures(s, &dir);
+    crate::finish_run(s, &dir, &mut summary, &outcome)?;
     outcome.map(|()| (summary, dir))
 }
 
@@ -218,29 +199,24 @@ fn read_steps(path: &Path) -> Vec<StepRecord> {
         .collect()
 }
 
-fn supervise(
-    s: &Scenario,
-    dir: &Path,
+/// What the supervision of one run needs.
+#[derive(Clone, Copy)]
+struct Ctx<'a> {
+    s: &'a Scenario,
+    dir: &'a Path,
     steps: u32,
     run: u64,
-    ns: &RunNamespace,
-    opts: &RunOptions,
-    stop: &AtomicBool,
-) -> (Summary, anyhow::Result<()>) {
+    ns: &'a RunNamespace,
+    opts: &'a RunOptions,
+    stop: &'a AtomicBool,
+}
+
+fn supervise(ctx: &Ctx<'_>) -> (Summary, anyhow::Result<()>) {
+    let (s, steps) = (ctx.s, ctx.steps);
     let started = Instant::now();
     let mut summary = Summary::new(&s.name, "processes", steps);
     let mut children: BTreeMap<String, Child> = BTreeMap::new();
-    let r = supervise_inner(
-        s,
-        dir,
-        steps,
-        run,
-        ns,
-        opts,
-        stop,
-        &mut summary,
-        &mut children,
-    );
+    let r = supervise_inner(ctx, &mut summary, &mut children);
     // Stop every child that is still there.
     let deadline = Instant::now() + Duration::from_secs(5);
     for (name, c) in children.iter_mut() {
@@ -257,18 +233,20 @@ fn supervise(
     (summary, r)
 }
 
-#[allow(clippy::too_many_arguments)]
 fn supervise_inner(
-    s: &Scenario,
-    dir: &Path,
-    steps: u32,
-    run: u64,
-    ns: &RunNamespace,
-    opts: &RunOptions,
-    stop: &AtomicBool,
+    ctx: &Ctx<'_>,
     summary: &mut Summary,
     children: &mut BTreeMap<String, Child>,
 ) -> anyhow::Result<()> {
+    let Ctx {
+        s,
+        dir,
+        steps,
+        run,
+        ns,
+        opts,
+        stop,
+    } = *ctx;
     let bins = bin_dir()?;
     let mut ep = Endpoint::new(ns, "launcher")?;
     ep.connect("plant")?;

@@ -3,7 +3,7 @@
 use crate::multi::{read_run_id, REMOTE};
 use anyhow::{bail, Context};
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::{now_us, AgentId, Control, Header, Message, Payload, PROTOCOL_VERSION};
+use dyncoop_protocol::{AgentId, Control, Message, Payload};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -14,21 +14,15 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
     ep.connect("launcher")?;
-    let msg = Message {
-        header: Header {
-            version: PROTOCOL_VERSION,
-            run,
-            sender: 0,
-            epoch: 0,
-            step: 0,
-            outer: 0,
-            inner: 0,
-            sent_at_us: now_us(),
-        },
-        payload: Payload::RemoveRequest {
+    let msg = Message::control(
+        run,
+        0,
+        0,
+        0,
+        Payload::RemoveRequest {
             agents: agents.to_vec(),
         },
-    };
+    );
     let until = Instant::now() + Duration::from_secs(30);
     // Re-send until acknowledged: the launcher may not have mapped our publisher yet, and a
     // sample published before that would be lost.

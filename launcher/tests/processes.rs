@@ -54,15 +54,23 @@ fn wait(mut child: Child, what: &str) -> std::process::ExitStatus {
     }
 }
 
-fn run(scenario: &Path, out: &Path, extra: &[&str]) {
-    let mut args = vec![
+/// `launcher run <scenario> --out <out>`.
+fn run_cmd(scenario: &Path, out: &Path) -> Command {
+    launcher(&[
         "run",
         scenario.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    let child = launcher(&args).spawn().unwrap();
+    ])
+}
+
+/// The process ids the launcher recorded for its children.
+fn pids(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap()
+}
+
+fn run(scenario: &Path, out: &Path, extra: &[&str]) {
+    let child = run_cmd(scenario, out).args(extra).spawn().unwrap();
     let status = wait(child, "launcher run");
     assert!(
         status.success(),
@@ -138,17 +146,9 @@ fn processes_match_in_process_and_removal_takes_effect_works() {
 fn sigkill_of_an_agent_is_survived_works() {
     let (file, dir) = light_scenario("kill", 12, false);
     let out = dir.join("run");
-    let mut child = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 4, &mut child);
-    let pids: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
+    let pids = pids(&out);
     let pid = pids["agent-3"].as_u64().unwrap();
     assert!(Command::new("kill")
         .args(["-9", &pid.to_string()])
@@ -194,14 +194,7 @@ fn sigkill_of_an_agent_is_survived_works() {
 fn remove_command_on_a_live_run_works() {
     let (file, dir) = light_scenario("remove", 10, false);
     let out = dir.join("run");
-    let mut child = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 3, &mut child);
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "5"])
         .spawn()
@@ -224,22 +217,8 @@ fn remove_command_on_a_live_run_works() {
 #[test]
 fn concurrent_runs_are_identical_works() {
     let (file, dir) = light_scenario("twins", 5, false);
-    let a = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        dir.join("a").to_str().unwrap(),
-    ])
-    .spawn()
-    .unwrap();
-    let b = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        dir.join("b").to_str().unwrap(),
-    ])
-    .spawn()
-    .unwrap();
+    let a = run_cmd(&file, &dir.join("a")).spawn().unwrap();
+    let b = run_cmd(&file, &dir.join("b")).spawn().unwrap();
     assert!(wait(a, "run a").success());
     assert!(wait(b, "run b").success());
     assert!(
@@ -252,15 +231,10 @@ fn concurrent_runs_are_identical_works() {
 fn traffic_table_lists_graph_edges_works() {
     let (file, dir) = light_scenario("traffic", 3, false);
     let out = dir.join("run");
-    let child = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .env("RUST_LOG", "info,traffic=debug")
-    .spawn()
-    .unwrap();
+    let child = run_cmd(&file, &out)
+        .env("RUST_LOG", "info,traffic=debug")
+        .spawn()
+        .unwrap();
     assert!(wait(child, "launcher run").success());
     let o = launcher(&["traffic", out.to_str().unwrap()])
         .output()
@@ -285,17 +259,9 @@ fn traffic_table_lists_graph_edges_works() {
 fn children_of_a_killed_launcher_exit_works() {
     let (file, dir) = light_scenario("orphans", 200, false);
     let out = dir.join("run");
-    let mut child = launcher(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ])
-    .spawn()
-    .unwrap();
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 2, &mut child);
-    let pids: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
+    let pids = pids(&out);
     child.kill().unwrap(); // SIGKILL: no chance to clean up
     child.wait().unwrap();
     let until = Instant::now() + Duration::from_secs(40);

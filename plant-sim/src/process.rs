@@ -7,10 +7,7 @@ use dyncoop_agent::process::agent_name;
 use dyncoop_agent::setup::SatelliteSetup;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
-use dyncoop_protocol::{
-    now_us, Actuation, AgentId, Control, Header, Measurement, Message, Payload, Scenario,
-    PROTOCOL_VERSION,
-};
+use dyncoop_protocol::{Actuation, AgentId, Control, Measurement, Message, Payload, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::io::Write;
@@ -72,19 +69,8 @@ pub fn run_plant(
     let setup = SatelliteSetup::from_scenario(scenario);
     let (mut plant, mut csv) = crate::satellite_plant(scenario, &setup, dir)?;
     let mut jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
-    let msg = |step: u32, epoch: u32, payload: Payload| Message {
-        header: Header {
-            version: PROTOCOL_VERSION,
-            run,
-            sender: 0,
-            epoch,
-            step,
-            outer: 0,
-            inner: 0,
-            sent_at_us: now_us(),
-        },
-        payload,
-    };
+    let msg =
+        |step: u32, epoch: u32, payload: Payload| Message::control(run, 0, epoch, step, payload);
     let parent = dyncoop_protocol::ipc::ParentWatch::new();
     ep.send(&msg(0, 0, Payload::Ready), &["launcher"])?;
     let mut st = State {

@@ -15,7 +15,7 @@ pub struct CostParts {
 }
 
 /// One closed-loop step.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StepRecord {
     /// Step index.
     pub step: u32,
@@ -60,14 +60,8 @@ pub fn record_step(
     let mut rec = StepRecord {
         step,
         wall_time_s,
-        cost: CostParts::default(),
-        qp_solves: 0,
-        qp_fallbacks: 0,
-        dropped_curvature: 0,
-        max_input_violation: 0.0,
-        max_state_violation: 0.0,
         agents: agents.keys().copied().collect(),
-        wait_share: 0.0,
+        ..Default::default()
     };
     for a in agents.values() {
         for k in 0..a.u.len() {

@@ -213,6 +213,24 @@ pub struct Key {
 }
 
 impl Message {
+    /// A control-plane message (outside the ADMM iterations, so outer = inner = 0),
+    /// stamped with the current time.
+    pub fn control(run: u64, sender: AgentId, epoch: u32, step: u32, payload: Payload) -> Self {
+        Message {
+            header: Header {
+                version: PROTOCOL_VERSION,
+                run,
+                sender,
+                epoch,
+                step,
+                outer: 0,
+                inner: 0,
+                sent_at_us: now_us(),
+            },
+            payload,
+        }
+    }
+
     /// The key this message answers.
     pub fn key(&self) -> Key {
         let h = &self.header;
