@@ -12,6 +12,7 @@
 // Index loops mirror the stage-wise math of the problem; iterator chains would hide it.
 #![allow(clippy::needless_range_loop)]
 
+pub mod active_set;
 pub mod convexify;
 pub mod logging;
 pub mod nlp;

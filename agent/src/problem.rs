@@ -415,6 +415,48 @@ pub fn warm_start_shifted<const NX: usize, const NU: usize>(
     w
 }
 
+/// A working set (per variable: −1 lower, 0 free, +1 upper bound) moved like
+/// [`warm_start_shifted`] moves the values: every stage one step earlier, the appended
+/// stage taken from the reference, the periodic parts rotated.
+pub fn shift_status<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    prev: &[i8],
+) -> Vec<i8> {
+    let (nn, tt) = (spec.horizon, spec.period);
+    let mut st = prev.to_vec();
+    let mut copy = |dst: usize, src: usize, len: usize| {
+        st[dst..dst + len].copy_from_slice(&prev[src..src + len]);
+    };
+    for k in 0..nn {
+        let src = if k + 1 < nn {
+            layout.u(k + 1)
+        } else {
+            layout.ut(nn % tt)
+        };
+        copy(layout.u(k), src, NU);
+    }
+    for k in 1..=nn {
+        let src = if k < nn {
+            layout.x(k + 1)
+        } else {
+            layout.xt(nn % tt)
+        };
+        copy(layout.x(k), src, NX);
+    }
+    for tau in 0..tt {
+        let src = (tau + 1) % tt;
+        copy(layout.ut(tau), layout.ut(src), NU);
+        copy(layout.xt(tau), layout.xt(src), NX);
+        let p = layout.p;
+        copy(layout.yt() + tau * p, layout.yt() + src * p, p);
+        for &(_, start) in &layout.copies {
+            copy(start + tau * p, start + src * p, p);
+        }
+    }
+    st
+}
+
 /// `y^pr(τ) = y(τ+1)` cyclically, with the period's gain on the element that wraps around.
 ///
 /// Departure from the authors' code: it adds the 2π to element `T−2` instead of `T−1`

@@ -61,8 +61,10 @@ pub struct QpSolution {
     /// Multipliers of the equality rows, in the convention `Px + q + A_eqᵀ y = 0` (plus
     /// bound terms), i.e. for the Lagrangian `f + yᵀ(A_eq x − b_eq)`.
     pub y_eq: Vec<f64>,
-    /// Backend iterations.
+    /// Backend iterations (interior-point iterations, or active-set changes).
     pub iterations: u32,
+    /// The fast backend failed and the reference (Clarabel) produced this solution.
+    pub reference_fallback: bool,
 }
 
 /// A QP solver that is set up once and re-solved with new linear terms.
@@ -73,6 +75,13 @@ pub trait QpBackend: Send {
     fn update_q(&mut self, q: &[f64]);
     /// Solve with the current data.
     fn solve(&mut self) -> QpSolution;
+    /// The working set of the last solve, per variable (−1 lower, 0 free, +1 upper), for
+    /// backends that warm-start from one.
+    fn active_set(&self) -> Option<Vec<i8>> {
+        None
+    }
+    /// Start the next solve from this working set (same variable order as the data).
+    fn set_active_set(&mut self, _status: Vec<i8>) {}
 }
 
 /// Setting a backend up failed (malformed data); distinct from a solve that does not converge.
@@ -302,6 +311,7 @@ impl Presolved {
             x: self.x_fixed.clone(),
             y_eq: vec![0.0; self.m_eq],
             iterations: 0,
+            reference_fallback: false,
         }
     }
 }
@@ -469,8 +479,125 @@ impl QpBackend for ClarabelQp {
             x,
             y_eq,
             iterations: s.iterations,
+            reference_fallback: false,
         }
     }
+}
+
+/// A backend wrapper that records every QP it is given: the data of each setup and the
+/// linear terms of the solves after it. Benchmarks and tests replay real QP sequences
+/// with it.
+pub struct Recording {
+    inner: Box<dyn QpBackend>,
+    log: std::sync::Arc<std::sync::Mutex<Vec<RecordedSetup>>>,
+}
+
+/// One setup and the linear terms solved with it, in order.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct RecordedSetup {
+    /// The data given to `setup` (its `q` is the one of the first solve only if no
+    /// `update_q` preceded it).
+    pub data: QpData,
+    /// The linear term of each solve.
+    pub solves: Vec<Vec<f64>>,
+}
+
+impl Recording {
+    /// Record what `inner` is given into `log`.
+    pub fn new(
+        inner: Box<dyn QpBackend>,
+        log: std::sync::Arc<std::sync::Mutex<Vec<RecordedSetup>>>,
+    ) -> Self {
+        Self { inner, log }
+    }
+}
+
+impl QpBackend for Recording {
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
+        self.log.lock().expect("log lock").push(RecordedSetup {
+            data: data.clone(),
+            solves: Vec::new(),
+        });
+        self.inner.setup(data)
+    }
+    fn update_q(&mut self, q: &[f64]) {
+        if let Some(last) = self.log.lock().expect("log lock").last_mut() {
+            last.data.q.clear();
+            last.data.q.extend_from_slice(q);
+        }
+        self.inner.update_q(q)
+    }
+    fn solve(&mut self) -> QpSolution {
+        if let Some(last) = self.log.lock().expect("log lock").last_mut() {
+            let q = last.data.q.clone();
+            last.solves.push(q);
+        }
+        self.inner.solve()
+    }
+    fn active_set(&self) -> Option<Vec<i8>> {
+        self.inner.active_set()
+    }
+    fn set_active_set(&mut self, status: Vec<i8>) {
+        self.inner.set_active_set(status)
+    }
+}
+
+/// How far a point is from satisfying a QP's KKT conditions (see [`kkt_errors`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct KktErrors {
+    /// `‖A x − b‖∞`.
+    pub equality: f64,
+    /// Largest bound violation divided by the bound's width (or by 1 for one-sided bounds).
+    pub bound_rel: f64,
+    /// Largest part of `g = Px + q + Aᵀy` that no bound multiplier of the right sign
+    /// explains, relative to `max(1, ‖q‖∞, ‖Px‖∞, ‖Aᵀy‖∞)`.
+    pub stationarity_rel: f64,
+    /// The objective `½xᵀPx + qᵀx`.
+    pub objective: f64,
+}
+
+/// KKT errors of `(x, y)` for `data`. A variable counts as at a bound when it is within
+/// `at_bound` times the bound's width of it; only there may `g` have the bound's sign.
+pub fn kkt_errors(data: &QpData, x: &[f64], y: &[f64], at_bound: f64) -> KktErrors {
+    let n = data.q.len();
+    let mut px = vec![0.0; n];
+    data.p_upper.sym_upper_mul_add(x, &mut px);
+    let mut aty = vec![0.0; n];
+    let mut ax = vec![0.0; data.b_eq.len()];
+    for k in 0..data.a_eq.v.len() {
+        let (i, j, v) = (data.a_eq.i[k], data.a_eq.j[k], data.a_eq.v[k]);
+        aty[j] += v * y[i];
+        ax[i] += v * x[j];
+    }
+    let inf = |v: &[f64]| v.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+    let scale = 1f64.max(inf(&data.q)).max(inf(&px)).max(inf(&aty));
+    let mut e = KktErrors {
+        equality: ax
+            .iter()
+            .zip(&data.b_eq)
+            .fold(0.0f64, |a, (l, r)| a.max((l - r).abs())),
+        objective: 0.5 * x.iter().zip(&px).map(|(a, b)| a * b).sum::<f64>()
+            + x.iter().zip(&data.q).map(|(a, b)| a * b).sum::<f64>(),
+        ..Default::default()
+    };
+    for k in 0..n {
+        let (lb, ub) = (data.lb[k], data.ub[k]);
+        let width = if (ub - lb).is_finite() { ub - lb } else { 1.0 };
+        let viol = (lb - x[k]).max(x[k] - ub).max(0.0);
+        e.bound_rel = e.bound_rel.max(viol / width.max(f64::MIN_POSITIVE));
+        let g = px[k] + data.q[k] + aty[k];
+        let tol = at_bound * width;
+        let at_lb = lb.is_finite() && x[k] - lb <= tol;
+        let at_ub = ub.is_finite() && ub - x[k] <= tol;
+        let unexplained = match (at_lb, at_ub) {
+            (true, true) => 0.0,
+            (true, false) => (-g).max(0.0),
+            (false, true) => g.max(0.0),
+            (false, false) => g.abs(),
+        };
+        e.stationarity_rel = e.stationarity_rel.max(unexplained / scale);
+    }
+    e
 }
 
 #[cfg(test)]

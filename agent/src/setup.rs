@@ -114,6 +114,7 @@ impl SatelliteSetup {
                 sqp_iterations: s.mpc.sqp_iterations as usize,
                 admm_iterations: s.mpc.admm_iterations as usize,
                 rho: s.mpc.admm_penalty,
+                backend: s.mpc.qp_backend,
             },
             r_ref,
         }

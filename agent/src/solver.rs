@@ -8,15 +8,17 @@
 //! Every variable takes part in the consensus (unshared ones have `z̄ = w`), so the ρ-term
 //! is a proximal term on them, as in the authors' scheme.
 
+use crate::active_set::ActiveSetWithFallback;
 use crate::convexify::{Convexifier, ConvexifyInfo};
 use crate::nlp::Nlp;
 use crate::problem::{
-    build_nlp, shift_output, warm_start_initial, warm_start_shifted, CooperationObjective, Layout,
-    MpcSpec,
+    build_nlp, shift_output, shift_status, warm_start_initial, warm_start_shifted,
+    CooperationObjective, Layout, MpcSpec,
 };
 use crate::qp::{ClarabelQp, QpBackend, QpData};
 use crate::transport::{Transport, TransportError};
 use dyncoop_dynamics::{Dynamics, Sampled};
+use dyncoop_protocol::scenario::QpBackendKind;
 use dyncoop_protocol::{
     AgentId, Consensus, Header, Key, Kind, Message, Payload, Plan, Proposal, PROTOCOL_VERSION,
 };
@@ -34,6 +36,8 @@ pub struct SolverSettings {
     pub admm_iterations: usize,
     /// ADMM penalty `ρ`.
     pub rho: f64,
+    /// QP backend.
+    pub backend: QpBackendKind,
 }
 
 /// What one step produced, for the plant and the run's records.
@@ -47,6 +51,8 @@ pub struct StepReport {
     pub cost: [f64; 3],
     /// QPs that failed and fell back to the candidate.
     pub qp_fallbacks: u32,
+    /// QPs the fast backend could not solve and Clarabel solved instead.
+    pub qp_backend_fallbacks: u32,
     /// QP solves.
     pub qp_solves: u32,
     /// Backend iterations summed over the step's QPs.
@@ -55,8 +61,12 @@ pub struct StepReport {
     pub dropped_curvature: u32,
     /// Largest `|w − z̄|` over shared variables after each inner iteration (`L·K` values).
     pub consensus_residual: Vec<f64>,
-    /// Wall time of the local computation (excluding waits is not attempted), s.
+    /// Wall time of the agent's step, s.
     pub wall_time: f64,
+    /// Part of it in QP setups and solves, s.
+    pub qp_time: f64,
+    /// Part of it in linearization and convexification, s.
+    pub linearize_time: f64,
     /// Time spent waiting for neighbours' messages (transport plus their compute), s.
     pub wait_time: f64,
 }
@@ -69,6 +79,7 @@ pub struct SolverState {
     gamma: Vec<f64>,
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
+    active_set: Option<Vec<i8>>,
 }
 
 impl StepReport {
@@ -78,9 +89,13 @@ impl StepReport {
             cost: self.cost,
             qp_solves: self.qp_solves,
             qp_fallbacks: self.qp_fallbacks,
+            qp_backend_fallbacks: self.qp_backend_fallbacks,
+            qp_iterations: self.qp_iterations,
             dropped_curvature: self.dropped_curvature,
             wall_time: self.wall_time,
             wait_time: self.wait_time,
+            qp_time: self.qp_time,
+            linearize_time: self.linearize_time,
         }
     }
 }
@@ -140,7 +155,10 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             y_pr: None,
             omit_change_once: false,
             convexifier: Convexifier::default(),
-            qp: Box::new(ClarabelQp::default()),
+            qp: match settings.backend {
+                QpBackendKind::ActiveSet => Box::new(ActiveSetWithFallback::new()),
+                QpBackendKind::Clarabel => Box::new(ClarabelQp::default()),
+            },
         }
     }
 
@@ -152,6 +170,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             gamma: self.gamma.clone(),
             y_pr: self.y_pr.clone(),
             omit_change_once: self.omit_change_once,
+            active_set: self.qp.active_set(),
         }
     }
 
@@ -162,6 +181,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.gamma = s.gamma;
         self.y_pr = s.y_pr;
         self.omit_change_once = s.omit_change_once;
+        self.qp.set_active_set(s.active_set.unwrap_or_default());
     }
 
     /// An input in internal units as SI.
@@ -240,6 +260,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     p[start..start + ylen].copy_from_slice(&old[old_start..old_start + ylen]);
                 }
             }
+        }
+        // The working set follows the same re-layout; copies start free.
+        if let Some(old) = self.qp.active_set().filter(|a| a.len() == self.layout.n) {
+            let mut st = vec![0; layout.n];
+            st[..own_end].copy_from_slice(&old[..own_end]);
+            self.qp.set_active_set(st);
         }
         self.layout = layout;
         self.gamma = gamma;
@@ -331,6 +357,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             w[start..start + ylen].copy_from_slice(&p.cooperation_output);
         }
 
+        // The working set moves with the warm start: one stage earlier.
+        if self.prev.is_some() {
+            if let Some(st) = self.qp.active_set().filter(|a| a.len() == n) {
+                self.qp.set_active_set(shift_status(&self.spec, &lay, &st));
+            }
+        }
         let nlp = self.nlp(x0);
         let candidate = w.clone();
         let mut w_local = w.clone();
@@ -339,6 +371,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             w: Vec::new(),
             cost: [0.0; 3],
             qp_fallbacks: 0,
+            qp_backend_fallbacks: 0,
             qp_solves: 0,
             qp_iterations: 0,
             dropped_curvature: 0,
@@ -347,6 +380,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             ),
             wall_time: 0.0,
             wait_time: 0.0,
+            qp_time: 0.0,
+            linearize_time: 0.0,
         };
         let rho = self.settings.rho;
         let holders_me: Vec<AgentId> = self
@@ -356,10 +391,13 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             .unwrap_or_else(|| vec![self.id]);
         let mut q = vec![0.0; n];
         for l in 0..self.settings.sqp_iterations {
-            let (data, info) = outer_qp(&nlp, &w, &self.lambda, &mut self.convexifier, rho);
+            let (data, info) = timed(&mut report.linearize_time, || {
+                outer_qp(&nlp, &w, &self.lambda, &mut self.convexifier, rho)
+            });
             report.dropped_curvature += info.dropped_curvature as u32;
             let grad = data.q.clone();
-            let ready = match self.qp.setup(&data) {
+            let qp = &mut self.qp;
+            let ready = match timed(&mut report.qp_time, || qp.setup(&data)) {
                 Ok(()) => true,
                 Err(e) => {
                     tracing::warn!(agent = self.id, step = t, outer = l, error = %e, "QP setup failed; using the candidate");
@@ -374,9 +412,13 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     for i in 0..n {
                         q[i] = grad[i] + self.gamma[i] + rho * (w[i] - zbar[i]);
                     }
-                    self.qp.update_q(&q);
-                    let sol = self.qp.solve();
+                    let qp = &mut self.qp;
+                    let sol = timed(&mut report.qp_time, || {
+                        qp.update_q(&q);
+                        qp.solve()
+                    });
                     report.qp_iterations += sol.iterations as u64;
+                    report.qp_backend_fallbacks += sol.reference_fallback as u32;
                     if sol.status.usable() {
                         for i in 0..n {
                             w_local[i] = w[i] + sol.x[i];

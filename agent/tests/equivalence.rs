@@ -174,3 +174,18 @@ fn check_with(s: &Scenario, label: &str, tol: f64) {
         o.rel_err
     );
 }
+
+/// The same two checks with the active-set backend inside ADMM (the oracle keeps Clarabel).
+#[test]
+fn admm_with_active_set_backend_matches_centralized_works() {
+    use dyncoop_protocol::scenario::QpBackendKind;
+    let mut small = scenario(3, 10, 2, 300);
+    small.mpc.qp_backend = QpBackendKind::ActiveSet;
+    let o = compare(&small);
+    eprintln!("small, active set: rel err {:e}", o.rel_err);
+    assert_eq!(o.fallbacks, 0);
+    assert!(o.rel_err < 1e-6, "small, active set: {:e}", o.rel_err);
+    let mut sat = scenario(5, 47, 1, 200);
+    sat.mpc.qp_backend = QpBackendKind::ActiveSet;
+    check(&sat, "satellites N=T=47, active set");
+}

@@ -1,5 +1,6 @@
 //! Benchmarks of the solver core on the paper's constellation:
-//! - `local_qp/*`: one agent's QP (agent 3, two neighbours) at t = 0 — Clarabel setup plus
+//! - `local_qp/*`: one agent's QP (agent 3, two neighbours) at t = 0 — Clarabel and the
+//!   active-set backend, setup plus
 //!   solve (once per outer iteration), and `update_q` plus solve (every ADMM iteration);
 //! - `mpc_step/*`: one closed-loop step of all five agents in-process (threads), for the
 //!   short (N = T = 47) and the paper's (N = 141) horizon.
@@ -7,6 +8,7 @@
 //! `cargo bench -p dyncoop-launcher`; the full step takes ~10 s a sample, so it runs ten.
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use dyncoop_agent::active_set::ActiveSetQp;
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::qp::{ClarabelQp, QpBackend};
 use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
@@ -72,6 +74,28 @@ fn local_qp(c: &mut Criterion) {
             }
             qp.update_q(&q);
             qp.solve()
+        })
+    });
+    // The same two figures for the active-set backend; its setup solve starts cold here
+    // (no working set carried in), its re-solves start from the previous working set.
+    g.bench_function("active_set_setup_and_solve_cold", |b| {
+        b.iter(|| {
+            let mut qp = ActiveSetQp::new();
+            qp.setup(&data).unwrap();
+            qp.solve()
+        })
+    });
+    let mut fast = ActiveSetQp::new();
+    fast.setup(&data).unwrap();
+    let _ = fast.solve();
+    g.bench_function("active_set_update_q_and_solve", |b| {
+        b.iter(|| {
+            k += 1;
+            for (i, v) in q.iter_mut().enumerate() {
+                *v = data.q[i] + 1e-3 * (((i + k) % 7) as f64 - 3.0);
+            }
+            fast.update_q(&q);
+            fast.solve()
         })
     });
     g.finish();

@@ -156,6 +156,7 @@ fn closed_loop(
         csv.write_step(t, &rows)?;
         plant.step(t, &inputs)?;
         summary.qp_fallbacks += rec.qp_fallbacks as u64;
+        summary.qp_backend_fallbacks += rec.qp_backend_fallbacks as u64;
         progress.step(t + 1, wall, rec.cost.cooperation);
         summary.per_step.push(rec);
         summary.steps_done = t + 1;

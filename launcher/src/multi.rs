@@ -146,6 +146,11 @@ pub fn run_processes(
     summary.per_step = read_steps(&dir.join("steps.jsonl"));
     summary.steps_done = summary.per_step.len() as u32;
     summary.qp_fallbacks = summary.per_step.iter().map(|r| r.qp_fallbacks as u64).sum();
+    summary.qp_backend_fallbacks = summary
+        .per_step
+        .iter()
+        .map(|r| r.qp_backend_fallbacks as u64)
+        .sum();
     crate::finish_run(s, &dir, &mut summary, &outcome)?;
     outcome.map(|()| (summary, dir))
 }

@@ -43,8 +43,10 @@ pub struct Summary {
     pub steps_done: u32,
     /// Total wall time, s.
     pub wall_time_s: f64,
-    /// Total QP fallbacks.
+    /// Total QP fallbacks (to the shifted candidate).
     pub qp_fallbacks: u64,
+    /// Total QPs the fast backend could not solve and Clarabel solved instead.
+    pub qp_backend_fallbacks: u64,
     /// Why the run ended early, if it did.
     pub error: Option<String>,
     /// Events.
@@ -65,6 +67,7 @@ impl Summary {
             steps_done: 0,
             wall_time_s: 0.0,
             qp_fallbacks: 0,
+            qp_backend_fallbacks: 0,
             error: None,
             events: Vec::new(),
             failures: Vec::new(),

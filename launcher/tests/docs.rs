@@ -62,6 +62,11 @@ fn summary_reference_documents_every_field_works() {
         max_state_violation: 0.0,
         agents: vec![1],
         wait_share: 0.0,
+        qp_backend_fallbacks: 0,
+        qp_iterations: 0,
+        qp_time_s: 0.0,
+        linearize_time_s: 0.0,
+        wait_time_s: 0.0,
     };
     let s = Summary {
         scenario: "x".into(),
@@ -70,6 +75,7 @@ fn summary_reference_documents_every_field_works() {
         steps_done: 1,
         wall_time_s: 0.0,
         qp_fallbacks: 0,
+        qp_backend_fallbacks: 0,
         error: None,
         events: vec![EventRecord {
             step: 1,

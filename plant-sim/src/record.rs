@@ -38,6 +38,21 @@ pub struct StepRecord {
     /// Mean over agents of the share of their step spent waiting for neighbours' messages.
     #[serde(default)]
     pub wait_share: f64,
+    /// Local QPs the fast backend could not solve and Clarabel solved, summed over agents.
+    #[serde(default)]
+    pub qp_backend_fallbacks: u32,
+    /// QP backend iterations (active-set changes or interior-point iterations), summed.
+    #[serde(default)]
+    pub qp_iterations: u64,
+    /// Mean over agents of the time in QP setups and solves, s.
+    #[serde(default)]
+    pub qp_time_s: f64,
+    /// Mean over agents of the time in linearization and convexification, s.
+    #[serde(default)]
+    pub linearize_time_s: f64,
+    /// Mean over agents of the time spent waiting for neighbours' messages, s.
+    #[serde(default)]
+    pub wait_time_s: f64,
 }
 
 /// What one agent contributed to a step: state and applied input (SI) and its solver figures.
@@ -82,7 +97,13 @@ pub fn record_step(
         rec.qp_solves += a.stats.qp_solves;
         rec.qp_fallbacks += a.stats.qp_fallbacks;
         rec.dropped_curvature += a.stats.dropped_curvature;
-        rec.wait_share += a.stats.wait_time / a.stats.wall_time.max(1e-12) / agents.len() as f64;
+        let share = 1.0 / agents.len() as f64;
+        rec.wait_share += a.stats.wait_time / a.stats.wall_time.max(1e-12) * share;
+        rec.qp_backend_fallbacks += a.stats.qp_backend_fallbacks;
+        rec.qp_iterations += a.stats.qp_iterations;
+        rec.qp_time_s += a.stats.qp_time * share;
+        rec.linearize_time_s += a.stats.linearize_time * share;
+        rec.wait_time_s += a.stats.wait_time * share;
     }
     rec
 }

@@ -78,12 +78,20 @@ pub struct StepStats {
     pub qp_solves: u32,
     /// QPs that fell back to the candidate.
     pub qp_fallbacks: u32,
+    /// QPs the fast backend could not solve and Clarabel solved instead.
+    pub qp_backend_fallbacks: u32,
+    /// QP backend iterations (active-set changes or interior-point iterations).
+    pub qp_iterations: u64,
     /// Outer iterations whose constraint curvature was dropped.
     pub dropped_curvature: u32,
     /// Wall time of the agent's step, s.
     pub wall_time: f64,
     /// Part of it spent waiting for neighbours' messages, s.
     pub wait_time: f64,
+    /// Part of it in QP setups and solves, s.
+    pub qp_time: f64,
+    /// Part of it in linearization and convexification, s.
+    pub linearize_time: f64,
 }
 
 /// Agent → plant: the input to apply now (SI), with the plan it belongs to.

@@ -145,6 +145,21 @@ pub struct MpcSpec {
     pub admm_iterations: u32,
     /// ADMM penalty `ρ` (in the solver's internal units).
     pub admm_penalty: f64,
+    /// QP backend of the local problems: `"active-set"` (default; warm-started, falls back
+    /// to Clarabel when it fails) or `"clarabel"` (interior point, the reference).
+    #[serde(default)]
+    pub qp_backend: QpBackendKind,
+}
+
+/// Which QP backend solves the local problems.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QpBackendKind {
+    /// Warm-started active-set method, Clarabel as its fallback.
+    ActiveSet,
+    /// Clarabel's interior-point method for every QP.
+    #[default]
+    Clarabel,
 }
 
 /// Weights, SI units (the solver rescales them to its internal units).

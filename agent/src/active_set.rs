@@ -1,0 +1,1399 @@
+//! A warm-started dual active-set QP backend (Goldfarb–Idnani on variable bounds) over a
+//! sparse KKT system whose pattern never changes.
+//!
+//! The problem is [`QpData`]'s `min ½xᵀPx + qᵀx, A x = b, lb ≤ x ≤ ub` with `P ≻ 0` (the
+//! ADMM proximal term makes every local QP strongly convex). It is first reduced by the same
+//! presolve as the Clarabel backend (fixed variables and singleton rows), so the kept
+//! equality rows have full rank.
+//!
+//! **Why a dual method.** The end satellites' optima are degenerate vertices: nearly all
+//! thrust bounds are active and the rest are pinned by the terminal conditions. A primal
+//! active-set method needs a feasible start, and a primal-dual (semismooth) one chattered
+//! there. The Goldfarb–Idnani method needs neither: it starts from any working set whose
+//! manifold minimizer has multipliers of the right sign, adds one violated bound at a time,
+//! and when a bound is linearly dependent on the working set (the direction does not move
+//! the variable) it takes a pure dual step that drops a bound instead. Every working set it
+//! forms is therefore linearly independent, and for strictly convex problems each step
+//! raises the dual objective, so it cannot cycle (up to round-off, which an iteration cap
+//! catches; the caller then falls back to Clarabel).
+//!
+//! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
+//! mostly stays the same (91–100 % of consecutive QPs): starting from the previous working
+//! set, a solve is usually one KKT solve and a check. Across outer iterations the matrices
+//! change but the working set is kept; across steps the caller shifts it by one stage.
+//!
+//! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −δI]` is the KKT matrix with the working set `W₀`
+//! of the last factorization eliminated (rows and columns of fixed variables replaced by
+//! identity rows), factored by QDLDL. Its pattern is the same for every working set, so the
+//! ordering and symbolic analysis are reused and only the numbers are refactored. Changes
+//! of the working set since `W₀` are a border `[K₀ V; Vᵀ D]` solved through a small dense
+//! Schur complement; when the border grows past [`MAX_BORDER`] the matrix is refactored.
+//! The small static `δ` makes `K₀` quasi-definite (so any symmetric ordering factors);
+//! iterative refinement against the exact (`δ = 0`) system removes its effect.
+
+use crate::qp::{
+    validate, ClarabelQp, Presolved, QpBackend, QpData, QpSetupError, QpSolution, QpStatus,
+};
+use clarabel::algebra::CscMatrix;
+use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
+use nalgebra::DMatrix;
+
+/// Border size at which `K₀` is refactored with the current working set.
+pub const MAX_BORDER: usize = 40;
+/// Static regularization of the equality block of `K₀`.
+const DELTA: f64 = 1e-12;
+/// A bound is violated beyond this fraction of its scale (half-width, at most 1).
+const TOL_PRIMAL: f64 = 1e-9;
+/// A multiplier has the wrong sign beyond this fraction of `1 + ‖q‖∞`.
+const TOL_DUAL: f64 = 1e-10;
+/// Refinement stops at this relative residual of the exact KKT system.
+const TOL_REFINE: f64 = 1e-15;
+/// A solve whose refinement stalls above this relative residual fails (the answer is
+/// certified separately against the KKT conditions at the end, see [`TOL_KKT`]).
+const TOL_ACCEPT: f64 = 1e-8;
+/// Refinement steps before a KKT solve is declared inaccurate.
+const MAX_REFINE: usize = 12;
+/// A solution is returned only if its equality residual and stationarity error are below
+/// this, relative to the size of the terms (the acceptance bound is 1e-9).
+pub const TOL_KKT: f64 = 1e-10;
+/// Rounds of fixing violated bounds when looking for a feasible start.
+const PHASE_ONE_ROUNDS: usize = 4;
+/// Bounds added between two verification solves.
+const VERIFY_EVERY: usize = 8;
+/// `|z_j|·P_jj` below this means the bound is linearly dependent on the working set.
+const TOL_DEPENDENT: f64 = 1e-12;
+
+/// Variable status: at its lower bound, free, or at its upper bound.
+pub type Status = i8;
+const LOWER: Status = -1;
+const FREE: Status = 0;
+const UPPER: Status = 1;
+
+/// Column-compressed sparse matrix (rows sorted within each column).
+#[derive(Debug, Clone, Default)]
+struct Csc {
+    #[allow(dead_code)]
+    rows: usize,
+    colptr: Vec<usize>,
+    rowval: Vec<usize>,
+    nzval: Vec<f64>,
+}
+
+impl Csc {
+    fn from_clarabel(m: CscMatrix<f64>) -> Self {
+        Csc {
+            rows: m.m,
+            colptr: m.colptr,
+            rowval: m.rowval,
+            nzval: m.nzval,
+        }
+    }
+    fn cols(&self) -> usize {
+        self.colptr.len() - 1
+    }
+    fn col(&self, j: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        (self.colptr[j]..self.colptr[j + 1]).map(move |p| (self.rowval[p], self.nzval[p]))
+    }
+    /// `y += M x`.
+    fn mul_add(&self, x: &[f64], y: &mut [f64]) {
+        for j in 0..self.cols() {
+            let xj = x[j];
+            if xj != 0.0 {
+                for (i, v) in self.col(j) {
+                    y[i] += v * xj;
+                }
+            }
+        }
+    }
+    /// `(Mᵀ y)_j`.
+    fn col_dot(&self, j: usize, y: &[f64]) -> f64 {
+        self.col(j).map(|(i, v)| v * y[i]).sum()
+    }
+}
+
+/// One change of the working set since the last factorization.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Item {
+    /// Free in `K₀`, fixed now: a constraint row `x̂_j = 0` with a new multiplier.
+    Fix(usize),
+    /// Fixed in `K₀`, free now: a new unknown `ξ` for the variable's value.
+    Release(usize),
+}
+
+/// The reduced problem's data and the solver state.
+#[derive(Default)]
+struct Core {
+    n: usize,
+    m: usize,
+    /// Full symmetric `P` (both triangles).
+    p: Csc,
+    /// `A` by columns (`m × n`).
+    a: Csc,
+    b: Vec<f64>,
+    lb: Vec<f64>,
+    ub: Vec<f64>,
+    q: Vec<f64>,
+    /// Diagonal of `P`.
+    p_diag: Vec<f64>,
+    /// Bound scale per variable (half-width capped at 1).
+    scale: Vec<f64>,
+
+    /// KKT pattern (upper triangle, order `n + m`) and the source of each entry.
+    kkt: Option<CscMatrix<f64>>,
+    /// Per KKT entry: `(row, col)` in the KKT and where its value comes from.
+    kkt_src: Vec<KktSrc>,
+    kkt_vals: Vec<f64>,
+    all_idx: Vec<usize>,
+    /// Ruiz equilibration of the KKT matrix: `K₀` is factored as `D K₀ D`.
+    equil: Vec<f64>,
+    fact: Option<QDLDLFactorisation<f64>>,
+    /// Working set at the factorization (only free/fixed matters).
+    st0: Vec<Status>,
+
+    /// Current working set.
+    st: Vec<Status>,
+    items: Vec<Item>,
+    /// `K₀⁻¹ V` per item.
+    z: Vec<Vec<f64>>,
+    /// Schur complement `D − Vᵀ K₀⁻¹ V`.
+    s: DMatrix<f64>,
+    s_lu: Option<nalgebra::LU<f64, nalgebra::Dyn, nalgebra::Dyn>>,
+
+    x: Vec<f64>,
+    y: Vec<f64>,
+    /// Signed bound multipliers: `Px + q + Aᵀy + μ = 0`; `μ ≥ 0` at upper, `≤ 0` at lower.
+    mu: Vec<f64>,
+    /// Active-set changes and KKT solves of the last solve.
+    changes: u32,
+    factorizations: u32,
+    k0_solves: u64,
+    work: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum KktSrc {
+    /// `P` entry at nz index `k` of `p`, between variables `i ≤ j`.
+    P { i: usize, j: usize, k: usize },
+    /// `A` entry at nz index `k`, column (variable) `c`.
+    A { c: usize, k: usize },
+    /// `−δ` on the equality block.
+    Reg,
+}
+
+/// Why a solve could not finish.
+#[derive(Debug)]
+enum Fail {
+    Infeasible,
+    Numerical(&'static str),
+    MaxIter,
+}
+
+impl Core {
+    fn nk(&self) -> usize {
+        self.n + self.m
+    }
+
+    /// Build the reduced data and the KKT pattern (reusing the symbolic factorization
+    /// when the pattern is the one of the previous setup).
+    fn load(
+        &mut self,
+        p_upper: CscMatrix<f64>,
+        a: CscMatrix<f64>,
+        b: Vec<f64>,
+        lb: Vec<f64>,
+        ub: Vec<f64>,
+    ) {
+        let n = lb.len();
+        let m = b.len();
+        // Full symmetric P from its upper triangle.
+        let mut t: Vec<(usize, usize, f64)> = Vec::with_capacity(2 * p_upper.nzval.len());
+        for j in 0..p_upper.n {
+            for p in p_upper.colptr[j]..p_upper.colptr[j + 1] {
+                let i = p_upper.rowval[p];
+                t.push((j, i, p_upper.nzval[p]));
+                if i != j {
+                    t.push((i, j, p_upper.nzval[p]));
+                }
+            }
+        }
+        let p = csc_from_sorted(n, n, t);
+        let a = Csc::from_clarabel(a);
+        let mut p_diag = vec![0.0; n];
+        for j in 0..n {
+            for (i, v) in p.col(j) {
+                if i == j {
+                    p_diag[j] += v;
+                }
+            }
+        }
+        // KKT upper triangle: P's upper part, Aᵀ in the (x, y) block, −δ on the y diagonal.
+        let mut e: Vec<(usize, usize, KktSrc)> =
+            Vec::with_capacity(p.nzval.len() + a.nzval.len() + m);
+        for j in 0..n {
+            for k in p.colptr[j]..p.colptr[j + 1] {
+                let i = p.rowval[k];
+                if i <= j {
+                    e.push((j, i, KktSrc::P { i, j, k }));
+                }
+            }
+        }
+        for c in 0..n {
+            for k in a.colptr[c]..a.colptr[c + 1] {
+                e.push((n + a.rowval[k], c, KktSrc::A { c, k }));
+            }
+        }
+        for r in 0..m {
+            e.push((n + r, n + r, KktSrc::Reg));
+        }
+        e.sort_by_key(|&(col, row, _)| (col, row));
+        let nk = n + m;
+        let mut colptr = vec![0usize; nk + 1];
+        for &(col, _, _) in &e {
+            colptr[col + 1] += 1;
+        }
+        for c in 0..nk {
+            colptr[c + 1] += colptr[c];
+        }
+        let rowval: Vec<usize> = e.iter().map(|&(_, r, _)| r).collect();
+        let same = match (&self.kkt, &self.fact) {
+            (Some(old), Some(_)) => old.colptr == colptr && old.rowval == rowval,
+            _ => false,
+        };
+        if !same {
+            self.fact = None;
+        }
+        self.kkt_src = e.iter().map(|&(_, _, s)| s).collect();
+        self.kkt_vals = vec![0.0; rowval.len()];
+        self.all_idx = (0..rowval.len()).collect();
+        self.kkt = Some(CscMatrix::new(nk, nk, colptr, rowval, vec![0.0; e.len()]));
+        self.scale = (0..n)
+            .map(|k| {
+                let h = 0.5 * (ub[k] - lb[k]);
+                if h.is_finite() && h > 0.0 {
+                    h.min(1.0)
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        self.n = n;
+        self.m = m;
+        self.p = p;
+        self.a = a;
+        self.b = b;
+        self.lb = lb;
+        self.ub = ub;
+        self.p_diag = p_diag;
+        self.x = vec![0.0; n];
+        self.y = vec![0.0; m];
+        self.mu = vec![0.0; n];
+        self.work = vec![0.0; nk];
+        self.equilibrate();
+        if self.st.len() != n {
+            self.st = vec![FREE; n];
+        }
+        // A warm working set must name bounds that exist.
+        for k in 0..n {
+            if (self.st[k] == UPPER && !self.ub[k].is_finite())
+                || (self.st[k] == LOWER && !self.lb[k].is_finite())
+            {
+                self.st[k] = FREE;
+            }
+        }
+    }
+
+    /// Symmetric Ruiz equilibration of `[P Aᵀ; A 0]`: the variables' units span seven
+    /// orders of magnitude (thrust in MN next to angles), and unequilibrated the factors of
+    /// the regularized KKT matrix lose most of their digits.
+    fn equilibrate(&mut self) {
+        let (n, m) = (self.n, self.m);
+        let mut d = vec![1.0; n + m];
+        let mut rmax = vec![0.0f64; n + m];
+        for _ in 0..12 {
+            rmax.iter_mut().for_each(|v| *v = 0.0);
+            for j in 0..n {
+                for (i, v) in self.p.col(j) {
+                    rmax[i] = rmax[i].max((d[i] * v * d[j]).abs());
+                }
+                for (r, v) in self.a.col(j) {
+                    let e = (d[n + r] * v * d[j]).abs();
+                    rmax[n + r] = rmax[n + r].max(e);
+                    rmax[j] = rmax[j].max(e);
+                }
+            }
+            let mut done = true;
+            for k in 0..n + m {
+                if rmax[k] > 0.0 {
+                    let c = 1.0 / rmax[k].sqrt();
+                    done &= (c - 1.0).abs() < 1e-2;
+                    d[k] *= c;
+                }
+            }
+            if done {
+                break;
+            }
+        }
+        self.equil = d;
+    }
+
+    /// `r ← K₀⁻¹ r` through the equilibrated factors.
+    fn k0_solve(&mut self, r: &mut [f64]) {
+        for (v, d) in r.iter_mut().zip(&self.equil) {
+            *v *= d;
+        }
+        self.fact.as_mut().expect("factored").solve(r);
+        self.k0_solves += 1;
+        for (v, d) in r.iter_mut().zip(&self.equil) {
+            *v *= d;
+        }
+    }
+
+    /// Factor `K₀` for the current working set; the border becomes empty.
+    fn refactor(&mut self) -> Result<(), Fail> {
+        let st = &self.st;
+        for (v, src) in self.kkt_vals.iter_mut().zip(&self.kkt_src) {
+            *v = match *src {
+                KktSrc::P { i, j, k } => {
+                    if st[i] != FREE || st[j] != FREE {
+                        if i == j {
+                            1.0
+                        } else {
+                            0.0
+                        }
+                    } else {
+                        self.equil[i] * self.p.nzval[k] * self.equil[j]
+                    }
+                }
+                KktSrc::A { c, k } => {
+                    if st[c] != FREE {
+                        0.0
+                    } else {
+                        let r = self.a.rowval[k];
+                        self.equil[self.n + r] * self.a.nzval[k] * self.equil[c]
+                    }
+                }
+                KktSrc::Reg => -DELTA,
+            };
+        }
+        match self.fact.as_mut() {
+            Some(f) => {
+                f.update_values(&self.all_idx, &self.kkt_vals);
+                f.refactor()
+                    .map_err(|_| Fail::Numerical("KKT refactorization"))?;
+            }
+            None => {
+                let kkt = self.kkt.as_mut().expect("load before refactor");
+                kkt.nzval.copy_from_slice(&self.kkt_vals);
+                let signs: Vec<i8> = (0..self.n + self.m)
+                    .map(|k| if k < self.n { 1 } else { -1 })
+                    .collect();
+                let settings = QDLDLSettingsBuilder::default()
+                    .Dsigns(signs)
+                    .regularize_eps(1e-14)
+                    .regularize_delta(1e-9)
+                    .build()
+                    .expect("static QDLDL settings are valid");
+                self.fact = Some(
+                    QDLDLFactorisation::new(kkt, Some(settings))
+                        .map_err(|_| Fail::Numerical("KKT factorization"))?,
+                );
+            }
+        }
+        self.factorizations += 1;
+        self.st0.clone_from(&self.st);
+        self.items.clear();
+        self.z.clear();
+        self.s = DMatrix::zeros(0, 0);
+        self.s_lu = None;
+        Ok(())
+    }
+
+    /// The border column of an item, in KKT coordinates.
+    fn v_col(&self, it: Item) -> Vec<(usize, f64)> {
+        match it {
+            Item::Fix(j) => vec![(j, 1.0)],
+            Item::Release(i) => {
+                let mut v: Vec<(usize, f64)> = self
+                    .p
+                    .col(i)
+                    .filter(|&(k, _)| self.st0[k] == FREE)
+                    .collect();
+                v.extend(self.a.col(i).map(|(r, a)| (self.n + r, a)));
+                v
+            }
+        }
+    }
+
+    fn p_entry(&self, i: usize, j: usize) -> f64 {
+        let (a, b) = (self.p.colptr[j], self.p.colptr[j + 1]);
+        match self.p.rowval[a..b].binary_search(&i) {
+            Ok(p) => self.p.nzval[a + p],
+            Err(_) => 0.0,
+        }
+    }
+
+    fn d_entry(&self, a: Item, b: Item) -> f64 {
+        match (a, b) {
+            (Item::Release(i), Item::Release(j)) => self.p_entry(i, j),
+            _ => 0.0,
+        }
+    }
+
+    /// Variable `k` changed between free and fixed: update the border.
+    fn toggle(&mut self, k: usize) -> Result<(), Fail> {
+        if let Some(pos) = self
+            .items
+            .iter()
+            .position(|&it| matches!(it, Item::Fix(j) | Item::Release(j) if j == k))
+        {
+            self.items.remove(pos);
+            self.z.remove(pos);
+            self.s = self.s.clone().remove_row(pos).remove_column(pos);
+            return self.factor_s();
+        }
+        if self.items.len() >= MAX_BORDER {
+            return self.refactor();
+        }
+        let it = if self.st0[k] == FREE {
+            Item::Fix(k)
+        } else {
+            Item::Release(k)
+        };
+        let v = self.v_col(it);
+        let mut zc = vec![0.0; self.nk()];
+        for &(r, val) in &v {
+            zc[r] = val;
+        }
+        self.k0_solve(&mut zc);
+        let nb = self.items.len();
+        let mut s = self.s.clone().resize(nb + 1, nb + 1, 0.0);
+        for (b, &itb) in self.items.iter().enumerate() {
+            // Vᵀ K₀⁻¹ V is symmetric; take the new column against the old items' V.
+            let vb = self.v_col(itb);
+            let val = self.d_entry(itb, it) - vb.iter().map(|&(r, x)| x * zc[r]).sum::<f64>();
+            s[(b, nb)] = val;
+            s[(nb, b)] = val;
+        }
+        s[(nb, nb)] = self.d_entry(it, it) - v.iter().map(|&(r, x)| x * zc[r]).sum::<f64>();
+        self.items.push(it);
+        self.z.push(zc);
+        self.s = s;
+        self.factor_s()
+    }
+
+    fn factor_s(&mut self) -> Result<(), Fail> {
+        self.s_lu = if self.items.is_empty() {
+            None
+        } else {
+            Some(self.s.clone().lu())
+        };
+        Ok(())
+    }
+
+    /// Solve the bordered, regularized system for KKT right-hand side `r` (length `n+m`,
+    /// zeros at fixed rows of `K₀`) and border right-hand side `t`; `r` becomes the solution.
+    fn bordered_solve(&mut self, r: &mut [f64], t: &mut [f64]) -> Result<(), Fail> {
+        self.k0_solve(r);
+        if self.items.is_empty() {
+            return Ok(());
+        }
+        for (a, &it) in self.items.iter().enumerate() {
+            t[a] -= self.v_col(it).iter().map(|&(k, v)| v * r[k]).sum::<f64>();
+        }
+        let lu = self.s_lu.as_ref().expect("border factored");
+        let mut tv = nalgebra::DVector::from_column_slice(t);
+        if !lu.solve_mut(&mut tv) {
+            return Err(Fail::Numerical("singular Schur complement"));
+        }
+        for (b, zc) in self.z.iter().enumerate() {
+            let xb = tv[b];
+            if xb != 0.0 {
+                for (rk, zk) in r.iter_mut().zip(zc) {
+                    *rk -= zk * xb;
+                }
+            }
+        }
+        t.copy_from_slice(tv.as_slice());
+        Ok(())
+    }
+
+    /// One regularized solve of the working set's KKT system for `(rx, ry)`; the step is
+    /// zero on fixed variables.
+    fn kkt_solve_once(
+        &mut self,
+        rx: &[f64],
+        ry: &[f64],
+        dx: &mut [f64],
+        y: &mut [f64],
+    ) -> Result<(), Fail> {
+        let (n, m) = (self.n, self.m);
+        let mut r = std::mem::take(&mut self.work);
+        r.resize(n + m, 0.0);
+        for k in 0..n {
+            r[k] = if self.st0[k] == FREE { rx[k] } else { 0.0 };
+        }
+        r[n..n + m].copy_from_slice(ry);
+        let mut t: Vec<f64> = self
+            .items
+            .iter()
+            .map(|&it| match it {
+                Item::Fix(_) => 0.0,
+                Item::Release(i) => rx[i],
+            })
+            .collect();
+        let res = self.bordered_solve(&mut r, &mut t);
+        if res.is_ok() {
+            for k in 0..n {
+                dx[k] = if self.st[k] == FREE && self.st0[k] == FREE {
+                    r[k]
+                } else {
+                    0.0
+                };
+            }
+            for (a, &it) in self.items.iter().enumerate() {
+                if let Item::Release(i) = it {
+                    dx[i] = t[a];
+                }
+            }
+            y.copy_from_slice(&r[n..n + m]);
+        }
+        self.work = r;
+        res
+    }
+
+    /// Solve the exact (`δ = 0`) KKT system of the working set,
+    /// `P_FF dx_F + A_Fᵀ y = rx_F`, `A_F dx_F = ry`, by iterative refinement of the
+    /// regularized bordered solve. `exact = false` (search directions, which the next
+    /// verification solve corrects) stops after one refinement step.
+    fn kkt_solve(
+        &mut self,
+        rx: &[f64],
+        ry: &[f64],
+        exact: bool,
+    ) -> Result<(Vec<f64>, Vec<f64>), Fail> {
+        match self.kkt_solve_refined(rx, ry, exact) {
+            // A border that has made the Schur complement ill-conditioned loses digits that
+            // refinement cannot win back; the factorization of the current set has none.
+            Err(Fail::Numerical(_)) if !self.items.is_empty() => {
+                self.refactor()?;
+                self.kkt_solve_refined(rx, ry, exact)
+            }
+            r => r,
+        }
+    }
+
+    fn kkt_solve_refined(
+        &mut self,
+        rx: &[f64],
+        ry: &[f64],
+        exact: bool,
+    ) -> Result<(Vec<f64>, Vec<f64>), Fail> {
+        let (n, m) = (self.n, self.m);
+        let mut dx = vec![0.0; n];
+        let mut y = vec![0.0; m];
+        self.kkt_solve_once(rx, ry, &mut dx, &mut y)?;
+        let mut ddx = vec![0.0; n];
+        let mut dy = vec![0.0; m];
+        let max_steps = if exact { MAX_REFINE } else { 1 };
+        let mut last = f64::INFINITY;
+        let mut err_rel = f64::INFINITY;
+        for _ in 0..=max_steps {
+            let (res_x, res_y, scale) = self.residual(rx, ry, &dx, &y);
+            let err = res_x
+                .iter()
+                .chain(&res_y)
+                .fold(0.0f64, |a, v| a.max(v.abs()));
+            if !err.is_finite() {
+                return Err(Fail::Numerical("non-finite KKT solution"));
+            }
+            err_rel = err / scale;
+            // Stop at the target, or when refinement no longer halves the residual: that
+            // is the round-off floor of this system.
+            if err_rel <= TOL_REFINE || err > 0.9 * last || !exact && last.is_finite() {
+                break;
+            }
+            last = err;
+            self.kkt_solve_once(&res_x, &res_y, &mut ddx, &mut dy)?;
+            for k in 0..n {
+                dx[k] += ddx[k];
+            }
+            for r in 0..m {
+                y[r] += dy[r];
+            }
+        }
+        if !exact || err_rel <= TOL_ACCEPT {
+            Ok((dx, y))
+        } else {
+            tracing::debug!(
+                residual = err_rel,
+                border = self.items.len(),
+                "KKT refinement stalled"
+            );
+            Err(Fail::Numerical("KKT refinement did not converge"))
+        }
+    }
+
+    /// Residual of the exact working-set system (zero at fixed rows).
+    /// Also returns the size of the terms that enter it, against which it is measured.
+    fn residual(&self, rx: &[f64], ry: &[f64], dx: &[f64], y: &[f64]) -> (Vec<f64>, Vec<f64>, f64) {
+        let (n, m) = (self.n, self.m);
+        let mut px = vec![0.0; n];
+        self.p.mul_add(dx, &mut px);
+        let mut res_x = vec![0.0; n];
+        let mut scale = 1.0f64;
+        for k in 0..n {
+            if self.st[k] == FREE {
+                let aty = self.a.col_dot(k, y);
+                res_x[k] = rx[k] - px[k] - aty;
+                scale = scale.max(rx[k].abs()).max(px[k].abs()).max(aty.abs());
+            }
+        }
+        let mut res_y = ry.to_vec();
+        for r in ry {
+            scale = scale.max(r.abs());
+        }
+        for k in 0..n {
+            if dx[k] != 0.0 {
+                for (r, a) in self.a.col(k) {
+                    res_y[r] -= a * dx[k];
+                }
+            }
+        }
+        debug_assert_eq!(res_y.len(), m);
+        (res_x, res_y, scale)
+    }
+
+    fn bound(&self, k: usize, side: Status) -> f64 {
+        if side == UPPER {
+            self.ub[k]
+        } else {
+            self.lb[k]
+        }
+    }
+
+    /// The minimizer on the working set's manifold, with its multipliers.
+    fn fresh_solve(&mut self) -> Result<(), Fail> {
+        let n = self.n;
+        let mut x_fix = vec![0.0; n];
+        for k in 0..n {
+            if self.st[k] != FREE {
+                x_fix[k] = self.bound(k, self.st[k]);
+            }
+        }
+        let mut rx: Vec<f64> = self.q.iter().map(|v| -v).collect();
+        let mut px = vec![0.0; n];
+        self.p.mul_add(&x_fix, &mut px);
+        for k in 0..n {
+            rx[k] -= px[k];
+        }
+        let mut ry = self.b.clone();
+        for k in 0..n {
+            if x_fix[k] != 0.0 {
+                for (r, a) in self.a.col(k) {
+                    ry[r] -= a * x_fix[k];
+                }
+            }
+        }
+        let (dx, y) = self.kkt_solve(&rx, &ry, true)?;
+        for k in 0..n {
+            self.x[k] = x_fix[k] + dx[k];
+        }
+        self.y = y;
+        self.update_mu();
+        Ok(())
+    }
+
+    fn update_mu(&mut self) {
+        let n = self.n;
+        let mut g = self.q.clone();
+        self.p.mul_add(&self.x, &mut g);
+        for k in 0..n {
+            self.mu[k] = if self.st[k] == FREE {
+                0.0
+            } else {
+                -(g[k] + self.a.col_dot(k, &self.y))
+            };
+        }
+    }
+
+    fn tol_dual(&self) -> f64 {
+        TOL_DUAL * (1.0 + self.q.iter().fold(0.0f64, |a, v| a.max(v.abs())))
+    }
+
+    /// Drop every bound whose multiplier has the wrong sign, until none has.
+    fn restore_dual_feasibility(&mut self, max_changes: u32) -> Result<(), Fail> {
+        let tol = self.tol_dual();
+        loop {
+            let wrong: Vec<usize> = (0..self.n)
+                .filter(|&k| self.st[k] != FREE && (self.st[k] as f64) * self.mu[k] < -tol)
+                .collect();
+            if wrong.is_empty() {
+                return Ok(());
+            }
+            for k in wrong {
+                self.st[k] = FREE;
+                self.toggle(k)?;
+                self.changes += 1;
+            }
+            if self.changes > max_changes {
+                return Err(Fail::MaxIter);
+            }
+            self.fresh_solve()?;
+        }
+    }
+
+    /// The most violated bound of a free variable (relative to its scale).
+    fn most_violated(&self) -> Option<(usize, Status)> {
+        let mut best: Option<(usize, Status, f64)> = None;
+        for k in 0..self.n {
+            if self.st[k] != FREE {
+                continue;
+            }
+            let (over, under) = (self.x[k] - self.ub[k], self.lb[k] - self.x[k]);
+            let (v, side) = if over > under {
+                (over, UPPER)
+            } else {
+                (under, LOWER)
+            };
+            let rel = v / self.scale[k];
+            if rel > TOL_PRIMAL && best.is_none_or(|b| rel > b.2) {
+                best = Some((k, side, rel));
+            }
+        }
+        best.map(|(k, s, _)| (k, s))
+    }
+
+    /// Goldfarb–Idnani from the current working set.
+    fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
+        let n = self.n;
+        loop {
+            // Verify on an exact solve of the working set; the steps in between move the
+            // iterate along inexact directions.
+            self.fresh_solve()?;
+            self.restore_dual_feasibility(max_changes)?;
+            if self.most_violated().is_none() {
+                break;
+            }
+            for _ in 0..VERIFY_EVERY {
+                let Some((j, side)) = self.most_violated() else {
+                    break;
+                };
+                self.add_bound(j, side, max_changes)?;
+            }
+        }
+        // Free variables may sit outside their bounds by up to the primal tolerance.
+        for k in 0..n {
+            if self.st[k] == FREE {
+                self.x[k] = self.x[k].clamp(self.lb[k], self.ub[k]);
+            }
+        }
+        self.certify()
+    }
+
+    /// Check the KKT conditions of the final point; the multipliers' signs were checked
+    /// by the last verification.
+    fn certify(&self) -> Result<(), Fail> {
+        let (n, m) = (self.n, self.m);
+        let mut g = self.q.clone();
+        self.p.mul_add(&self.x, &mut g);
+        let mut scale = 1.0f64;
+        let mut stat = 0.0f64;
+        for k in 0..n {
+            let aty = self.a.col_dot(k, &self.y);
+            scale = scale.max(g[k].abs()).max(aty.abs());
+            if self.st[k] == FREE {
+                stat = stat.max((g[k] + aty).abs());
+            }
+        }
+        let mut ax = vec![0.0; m];
+        self.a.mul_add(&self.x, &mut ax);
+        let mut eq = 0.0f64;
+        let mut bscale = 1.0f64;
+        for r in 0..m {
+            eq = eq.max((ax[r] - self.b[r]).abs());
+            bscale = bscale.max(self.b[r].abs()).max(ax[r].abs());
+        }
+        if stat <= TOL_KKT * scale && eq <= TOL_KKT * bscale {
+            Ok(())
+        } else {
+            Err(Fail::Numerical("KKT conditions not met"))
+        }
+    }
+
+    /// Primal active-set method from the current point, which must be feasible (the
+    /// previous solution of a QP with the same constraints: inside ADMM only `q` changes).
+    /// Every change it makes is one the new optimum needs, where the dual method would
+    /// first drop every bound whose multiplier turned and then add most of them back.
+    fn solve_primal(&mut self, max_changes: u32) -> Result<(), Fail> {
+        let n = self.n;
+        loop {
+            let x_prev = self.x.clone();
+            self.fresh_solve()?;
+            // Ratio test along x_prev → manifold minimizer; ties go to the lowest index.
+            let mut alpha = 1.0;
+            let mut block: Option<(usize, Status)> = None;
+            for k in 0..n {
+                if self.st[k] != FREE {
+                    continue;
+                }
+                let p = self.x[k] - x_prev[k];
+                let (room, side) = if p > 0.0 {
+                    (self.ub[k] - x_prev[k], UPPER)
+                } else if p < 0.0 {
+                    (self.lb[k] - x_prev[k], LOWER)
+                } else {
+                    continue;
+                };
+                let a = (room / p).max(0.0);
+                if a < alpha {
+                    alpha = a;
+                    block = Some((k, side));
+                }
+            }
+            self.changes += 1;
+            if self.changes > max_changes {
+                return Err(Fail::MaxIter);
+            }
+            if let Some((k, side)) = block {
+                for i in 0..n {
+                    self.x[i] = x_prev[i] + alpha * (self.x[i] - x_prev[i]);
+                }
+                self.x[k] = self.bound(k, side);
+                self.st[k] = side;
+                self.toggle(k)?;
+                continue;
+            }
+            // At the manifold minimizer: optimal unless a multiplier has the wrong sign.
+            let tol = self.tol_dual();
+            let mut worst: Option<(usize, f64)> = None;
+            for k in 0..n {
+                let v = (self.st[k] as f64) * self.mu[k];
+                if self.st[k] != FREE && v < -tol && worst.is_none_or(|w| v < w.1) {
+                    worst = Some((k, v));
+                }
+            }
+            let Some((k, _)) = worst else {
+                return Ok(());
+            };
+            self.st[k] = FREE;
+            self.toggle(k)?;
+        }
+    }
+
+    /// A feasible point for new constraints, from the warm working set: the manifold
+    /// minimizer, with the free variables that leave their bounds fixed there, a few rounds.
+    /// Returns whether the point is feasible (its working set may still be dependent, which
+    /// the KKT solves report as a numerical failure).
+    fn phase_one(&mut self) -> Result<bool, Fail> {
+        for _ in 0..PHASE_ONE_ROUNDS {
+            self.fresh_solve()?;
+            let mut violated = false;
+            for k in 0..self.n {
+                if self.st[k] != FREE {
+                    continue;
+                }
+                let tol = TOL_PRIMAL * self.scale[k];
+                let side = if self.x[k] > self.ub[k] + tol {
+                    UPPER
+                } else if self.x[k] < self.lb[k] - tol {
+                    LOWER
+                } else {
+                    continue;
+                };
+                self.st[k] = side;
+                self.toggle(k)?;
+                self.changes += 1;
+                violated = true;
+            }
+            if !violated {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// One Goldfarb–Idnani major iteration: bring the violated bound `(j, side)` into the
+    /// working set, dropping bounds whose multipliers would change sign on the way.
+    fn add_bound(&mut self, j: usize, side: Status, max_changes: u32) -> Result<(), Fail> {
+        let n = self.n;
+        let sg = side as f64;
+        let beta = self.bound(j, side);
+        let mut rx = vec![0.0; n];
+        let ry = vec![0.0; self.m];
+        let mut pz = vec![0.0; n];
+        let mut dmu = vec![0.0; n];
+        let mut t_acc = 0.0;
+        loop {
+            // Push x_j toward its bound with force t: Px + q + Aᵀy + μ_W + σ t e_j = 0.
+            rx.iter_mut().for_each(|v| *v = 0.0);
+            rx[j] = -sg;
+            let (z, dy) = self.kkt_solve(&rx, &ry, false)?;
+            pz.iter_mut().for_each(|v| *v = 0.0);
+            self.p.mul_add(&z, &mut pz);
+            for k in 0..n {
+                dmu[k] = if self.st[k] == FREE {
+                    0.0
+                } else {
+                    -(pz[k] + self.a.col_dot(k, &dy))
+                };
+            }
+            // A bound that the direction does not move is dependent on the working set:
+            // only the dual step (dropping a bound) is possible.
+            let zj = z[j];
+            let t1 = if sg * zj * self.p_diag[j] < -TOL_DEPENDENT {
+                (sg * (self.x[j] - beta)).max(0.0) / (-sg * zj)
+            } else {
+                f64::INFINITY
+            };
+            let mut t2 = f64::INFINITY;
+            let mut drop = usize::MAX;
+            for k in 0..n {
+                let s = self.st[k] as f64;
+                if s != 0.0 && s * dmu[k] < 0.0 {
+                    let t = (s * self.mu[k]).max(0.0) / (-s * dmu[k]);
+                    // Ties go to the lowest index (deterministic; Bland-like).
+                    if t < t2 {
+                        t2 = t;
+                        drop = k;
+                    }
+                }
+            }
+            if !t1.is_finite() && !t2.is_finite() {
+                return Err(Fail::Infeasible);
+            }
+            let t = t1.min(t2);
+            t_acc += t;
+            for k in 0..n {
+                self.x[k] += t * z[k];
+                self.mu[k] += t * dmu[k];
+            }
+            for r in 0..self.m {
+                self.y[r] += t * dy[r];
+            }
+            self.changes += 1;
+            if self.changes > max_changes {
+                return Err(Fail::MaxIter);
+            }
+            if t1 <= t2 {
+                self.st[j] = side;
+                self.x[j] = beta;
+                self.mu[j] = sg * t_acc;
+                return self.toggle(j);
+            }
+            self.st[drop] = FREE;
+            self.mu[drop] = 0.0;
+            self.toggle(drop)?;
+        }
+    }
+}
+
+fn csc_from_sorted(rows: usize, cols: usize, mut t: Vec<(usize, usize, f64)>) -> Csc {
+    // (col, row, value) → CSC with duplicates summed.
+    t.sort_by_key(|&(c, r, _)| (c, r));
+    let mut colptr = vec![0usize; cols + 1];
+    let mut rowval = Vec::with_capacity(t.len());
+    let mut nzval: Vec<f64> = Vec::with_capacity(t.len());
+    let mut last: Option<(usize, usize)> = None;
+    for &(c, r, v) in &t {
+        if last == Some((c, r)) {
+            *nzval.last_mut().expect("entry exists") += v;
+        } else {
+            rowval.push(r);
+            nzval.push(v);
+            colptr[c + 1] += 1;
+            last = Some((c, r));
+        }
+    }
+    for c in 0..cols {
+        colptr[c + 1] += colptr[c];
+    }
+    Csc {
+        rows,
+        colptr,
+        rowval,
+        nzval,
+    }
+}
+
+/// The dual active-set backend (see the module documentation).
+///
+/// Its working set is kept between solves and setups in the original variables' indices;
+/// [`QpBackend::active_set`] and [`QpBackend::set_active_set`] let the caller shift it
+/// across time steps.
+#[derive(Default)]
+pub struct ActiveSetQp {
+    pre: Presolved,
+    core: Core,
+    /// Working set in the original (unreduced) variables; empty before the first solve.
+    warm: Vec<Status>,
+    q_full: Vec<f64>,
+    ready: bool,
+    /// The core holds a feasible point of the current constraints (a solution since the
+    /// last setup), so the next solve can take the primal path.
+    feasible: bool,
+}
+
+impl ActiveSetQp {
+    /// A backend with no working set yet (the first solve starts cold).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Factorizations of `K₀` and solves with it since the backend was made.
+    pub fn counters(&self) -> (u32, u64) {
+        (self.core.factorizations, self.core.k0_solves)
+    }
+}
+
+impl QpBackend for ActiveSetQp {
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
+        validate(data)?;
+        let pre = Presolved::new(data);
+        let red = pre.reduced(data);
+        let nr = pre.free.len();
+        // Carry the working set over in the reduced indices of this setup.
+        let st: Vec<Status> = if self.warm.len() == data.q.len() {
+            pre.free.iter().map(|&c| self.warm[c]).collect()
+        } else {
+            vec![FREE; nr]
+        };
+        self.core.st = st;
+        let mut p_csc = red.p_upper.to_csc();
+        p_csc.m = nr;
+        self.core.load(p_csc, red.a.to_csc(), red.b, red.lb, red.ub);
+        self.pre = pre;
+        self.q_full = data.q.clone();
+        self.feasible = false;
+        self.ready = self.core.refactor().is_ok();
+        if !self.ready {
+            // A warm set that does not factor is dropped; a cold one must.
+            self.core.st = vec![FREE; nr];
+            self.ready = self.core.refactor().is_ok();
+        }
+        if !self.ready {
+            return Err(QpSetupError("the KKT matrix could not be factored".into()));
+        }
+        Ok(())
+    }
+
+    fn update_q(&mut self, q: &[f64]) {
+        self.q_full.copy_from_slice(q);
+    }
+
+    fn solve(&mut self) -> QpSolution {
+        if self.pre.infeasible {
+            return self.pre.infeasible_solution();
+        }
+        let mut qr = Vec::new();
+        self.pre.reduced_q(&self.q_full, &mut qr);
+        self.core.q = qr;
+        self.core.changes = 0;
+        let max_changes = (2 * self.core.n + 50) as u32;
+        let mut result;
+        if self.feasible {
+            let saved = (self.core.x.clone(), self.core.st.clone());
+            result = self.core.solve_primal(max_changes);
+            if result.is_err() {
+                // Back to the last solution's working set for the dual method.
+                self.core.x = saved.0;
+                self.core.st = saved.1;
+                result = self
+                    .core
+                    .refactor()
+                    .and_then(|()| self.core.solve(max_changes));
+            }
+        } else {
+            // New constraints: a feasible start from the warm working set, then the primal
+            // method; the dual method when that does not work out.
+            let saved = self.core.st.clone();
+            result = match self.core.phase_one() {
+                Ok(true) => self.core.solve_primal(max_changes),
+                Ok(false) => Err(Fail::MaxIter),
+                Err(e) => Err(e),
+            };
+            if result.is_err() {
+                self.core.st = saved;
+                result = self
+                    .core
+                    .refactor()
+                    .and_then(|()| self.core.solve(max_changes));
+            }
+        }
+        if let Err(Fail::Numerical(_)) = result {
+            // A working set inherited across linearizations can be (nearly) dependent for
+            // the new matrices: start once more from the empty set.
+            self.core.st = vec![FREE; self.core.n];
+            result = self
+                .core
+                .refactor()
+                .and_then(|()| self.core.solve(max_changes));
+        }
+        let status = match &result {
+            Ok(()) => QpStatus::Solved,
+            Err(Fail::Infeasible) => QpStatus::Infeasible,
+            Err(Fail::MaxIter) => QpStatus::MaxIterations,
+            Err(Fail::Numerical(why)) => {
+                tracing::debug!(reason = why, "active-set QP failed numerically");
+                QpStatus::NumericalError
+            }
+        };
+        self.feasible = result.is_ok();
+        if result.is_err() {
+            // Do not carry a broken working set into the next solve.
+            self.core.st = vec![FREE; self.core.n];
+            let _ = self.core.refactor();
+        }
+        let (x, y_eq) = self.pre.recover(&self.core.x, &self.core.y, &self.q_full);
+        let mut warm = vec![FREE; self.q_full.len()];
+        for (k, &c) in self.pre.free.iter().enumerate() {
+            warm[c] = self.core.st[k];
+        }
+        self.warm = warm;
+        QpSolution {
+            status,
+            x,
+            y_eq,
+            iterations: self.core.changes,
+            reference_fallback: false,
+        }
+    }
+
+    fn active_set(&self) -> Option<Vec<i8>> {
+        (!self.warm.is_empty()).then(|| self.warm.clone())
+    }
+
+    fn set_active_set(&mut self, s: Vec<i8>) {
+        self.warm = s;
+    }
+}
+
+/// The default backend: [`ActiveSetQp`], and Clarabel for any QP it cannot solve.
+///
+/// Clarabel is set up only when needed (then once per outer iteration), so the fast path
+/// pays nothing for the fallback but a copy of the data.
+#[derive(Default)]
+pub struct ActiveSetWithFallback {
+    fast: ActiveSetQp,
+    fast_ready: bool,
+    reference: ClarabelQp,
+    reference_ready: bool,
+    data: QpData,
+}
+
+impl ActiveSetWithFallback {
+    /// A backend with no working set yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+impl QpBackend for ActiveSetWithFallback {
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
+        validate(data)?;
+        self.data.clone_from(data);
+        self.reference_ready = false;
+        self.fast_ready = match self.fast.setup(data) {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::warn!(error = %e, "active-set setup failed; using Clarabel");
+                false
+            }
+        };
+        Ok(())
+    }
+
+    fn update_q(&mut self, q: &[f64]) {
+        self.data.q.copy_from_slice(q);
+        self.fast.update_q(q);
+    }
+
+    fn solve(&mut self) -> QpSolution {
+        if self.fast_ready {
+            let sol = self.fast.solve();
+            if sol.status.usable() {
+                return sol;
+            }
+            tracing::debug!(status = ?sol.status, "active-set QP failed; solving it with Clarabel");
+        }
+        if self.reference_ready {
+            self.reference.update_q(&self.data.q);
+        } else if let Err(e) = self.reference.setup(&self.data) {
+            tracing::warn!(error = %e, "Clarabel setup failed");
+            return QpSolution {
+                status: QpStatus::NumericalError,
+                x: vec![0.0; self.data.q.len()],
+                y_eq: vec![0.0; self.data.b_eq.len()],
+                iterations: 0,
+                reference_fallback: true,
+            };
+        } else {
+            self.reference_ready = true;
+        }
+        let mut sol = self.reference.solve();
+        sol.reference_fallback = true;
+        sol
+    }
+
+    fn active_set(&self) -> Option<Vec<i8>> {
+        self.fast.active_set()
+    }
+
+    fn set_active_set(&mut self, status: Vec<i8>) {
+        self.fast.set_active_set(status)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::qp::kkt_errors;
+    use crate::sparse::Triplets;
+
+    /// A deterministic generator, so the cases are the same on every run.
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        }
+    }
+
+    /// LP-like QPs as the end satellites': `P = 2I` plus a little coupling, boxes that are
+    /// tiny against the linear term, so the optimum is a vertex with more active bounds than
+    /// free directions; equality rows through a known interior point.
+    fn lp_like(seed: u64, n: usize, m: usize) -> QpData {
+        let mut g = Lcg(seed);
+        let mut p = Triplets::new(n, n);
+        for k in 0..n {
+            p.push(k, k, 2.0);
+            if k + 1 < n {
+                p.push(k, k + 1, 0.1 * g.next());
+            }
+        }
+        let mut a = Triplets::new(m, n);
+        let x0: Vec<f64> = (0..n).map(|_| 0.5e-3 * g.next()).collect();
+        let mut b = vec![0.0; m];
+        for r in 0..m {
+            for _ in 0..4 {
+                let c = ((g.next() + 1.0) * 0.5 * n as f64) as usize % n;
+                let v = g.next();
+                a.push(r, c, v);
+                b[r] += v * x0[c];
+            }
+            // A chain so the rows stay independent.
+            a.push(r, r, 1.0);
+            b[r] += x0[r];
+        }
+        QpData {
+            p_upper: p,
+            q: (0..n).map(|_| g.next()).collect(),
+            a_eq: a,
+            b_eq: b,
+            lb: vec![-1e-3; n],
+            ub: (0..n)
+                .map(|k| if k % 7 == 3 { f64::INFINITY } else { 1e-3 })
+                .collect(),
+        }
+    }
+
+    fn check(data: &QpData, sol: &QpSolution, what: &str) {
+        assert!(sol.status.usable(), "{what}: {:?}", sol.status);
+        let e = kkt_errors(data, &sol.x, &sol.y_eq, 1e-12);
+        assert!(e.equality <= 1e-9, "{what}: {e:?}");
+        assert!(e.bound_rel <= 1e-12, "{what}: {e:?}");
+        assert!(e.stationarity_rel <= 1e-9, "{what}: {e:?}");
+        // Weak duality against Clarabel's point: f(x) + y*ᵀ(Ax − b) ≥ f* for x within the
+        // bounds, so Clarabel (feasible to ~1e-10) cannot beat the exact optimum by more
+        // than its equality residual times the multipliers.
+        let mut reference = ClarabelQp::default();
+        reference.setup(data).unwrap();
+        let r = reference.solve();
+        let er = kkt_errors(data, &r.x, &r.y_eq, 1e-6);
+        let mut corrected = er.objective;
+        for k in 0..data.a_eq.v.len() {
+            corrected += sol.y_eq[data.a_eq.i[k]] * data.a_eq.v[k] * r.x[data.a_eq.j[k]];
+        }
+        for (y, b) in sol.y_eq.iter().zip(&data.b_eq) {
+            corrected -= y * b;
+        }
+        assert!(
+            (e.objective - corrected).abs() <= 1e-9,
+            "{what}: objective {} vs Clarabel {} (corrected {corrected})",
+            e.objective,
+            er.objective
+        );
+    }
+
+    #[test]
+    fn lp_like_qps_cold_and_warm_satisfy_kkt_works() {
+        let mut degenerate = 0;
+        for seed in 0..20 {
+            let mut data = lp_like(seed, 40, 12);
+            let mut qp = ActiveSetQp::new();
+            qp.setup(&data).unwrap();
+            let sol = qp.solve();
+            check(&data, &sol, &format!("seed {seed} cold"));
+            let active = qp.active_set().unwrap();
+            let n_active = active.iter().filter(|&&s| s != 0).count();
+            // Degenerate vertices: as many active bounds as free directions (n − m) or more.
+            if n_active >= 40 - 12 {
+                degenerate += 1;
+            }
+            // ADMM-like: small moves of q, solved from the previous working set.
+            let mut g = Lcg(seed + 1000);
+            for k in 0..10 {
+                for v in data.q.iter_mut() {
+                    *v += 0.05 * g.next();
+                }
+                qp.update_q(&data.q);
+                let sol = qp.solve();
+                check(&data, &sol, &format!("seed {seed} warm {k}"));
+            }
+        }
+        assert!(
+            degenerate >= 5,
+            "only {degenerate} of 20 cases are degenerate"
+        );
+    }
+
+    #[test]
+    fn infeasible_box_is_reported_works() {
+        let mut data = lp_like(3, 10, 4);
+        // Rows that ask for more than the boxes allow.
+        for b in data.b_eq.iter_mut() {
+            *b = 1.0;
+        }
+        let mut qp = ActiveSetQp::new();
+        qp.setup(&data).unwrap();
+        assert!(!qp.solve().status.usable());
+        // The wrapper then asks Clarabel, which agrees it is infeasible.
+        let mut w = ActiveSetWithFallback::new();
+        w.setup(&data).unwrap();
+        let s = w.solve();
+        assert!(s.reference_fallback && !s.status.usable());
+    }
+
+    #[test]
+    fn working_set_carries_over_and_can_be_replaced_works() {
+        let data = lp_like(7, 30, 8);
+        let mut qp = ActiveSetQp::new();
+        qp.setup(&data).unwrap();
+        let cold = qp.solve();
+        let cold_changes = cold.iterations;
+        // Same problem again from its own optimal working set: no change at all.
+        qp.setup(&data).unwrap();
+        let warm = qp.solve();
+        assert_eq!(warm.iterations, 1, "one verification pass, no change");
+        assert!(cold_changes > 1);
+        for (a, b) in cold.x.iter().zip(&warm.x) {
+            assert!((a - b).abs() <= 1e-12);
+        }
+        // A wrong working set is corrected, not trusted.
+        qp.set_active_set(vec![1; 30]);
+        qp.setup(&data).unwrap();
+        check(&data, &qp.solve(), "from an all-upper working set");
+    }
+}
