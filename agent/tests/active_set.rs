@@ -153,7 +153,7 @@ fn active_set_matches_clarabel_on_satellite_qps_works() {
 #[ignore = "timing figures, not a check"]
 fn replay_timing() {
     use dyncoop_agent::qp::{RecordedSetup, Recording};
-    let name = std::env::var("SCEN").unwrap_or("satellites.toml".into());
+    let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
     let path = format!("{}/../scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
     let s = Scenario::load(std::path::Path::new(&path)).unwrap();
     let setup = SatelliteSetup::from_scenario(&s);
