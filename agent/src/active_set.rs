@@ -17,6 +17,12 @@
 //! raises the dual objective, so it cannot cycle (up to round-off, which an iteration cap
 //! catches; the caller then falls back to Clarabel).
 //!
+//! **Three paths.** Inside ADMM (same constraints, new `q`): a primal active-set pass from
+//! the previous solution, which is feasible. After a new linearization: the manifold
+//! minimizer of the carried-over working set, with violated bounds fixed for a few rounds,
+//! as a feasible start for the primal pass. When that fails: the dual method from the
+//! carried-over set, then from the empty set.
+//!
 //! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
 //! mostly stays the same (91–100 % of consecutive QPs): starting from the previous working
 //! set, a solve is usually one KKT solve and a check. Across outer iterations the matrices
@@ -837,6 +843,13 @@ impl Core {
                     continue;
                 }
                 let p = self.x[k] - x_prev[k];
+                // A bound the full step crosses by less than the primal tolerance does not
+                // block (the end clips to it): such crossings are round-off, and a bound
+                // added for them can be dependent on the working set.
+                let tol = TOL_PRIMAL * self.scale[k];
+                if self.x[k] <= self.ub[k] + tol && self.x[k] >= self.lb[k] - tol {
+                    continue;
+                }
                 let (room, side) = if p > 0.0 {
                     (self.ub[k] - x_prev[k], UPPER)
                 } else if p < 0.0 {
@@ -1031,12 +1044,70 @@ pub struct ActiveSetQp {
     /// The core holds a feasible point of the current constraints (a solution since the
     /// last setup), so the next solve can take the primal path.
     feasible: bool,
+    /// Whether a solve may fall back to the (slower) dual method and a cold start.
+    dual_allowed: bool,
+    /// The next solve goes straight to the dual method from the current working set.
+    dual_next: bool,
 }
 
 impl ActiveSetQp {
     /// A backend with no working set yet (the first solve starts cold).
     pub fn new() -> Self {
-        Self::default()
+        Self {
+            dual_allowed: true,
+            ..Self::default()
+        }
+    }
+
+    /// Whether a failing primal path may go on with the dual method and a cold start
+    /// (thorough, but on hard QPs far slower than handing the QP to the reference).
+    pub fn allow_dual(&mut self, yes: bool) {
+        self.dual_allowed = yes;
+    }
+
+    /// Start the next solve's primal path at another solver's solution `(x, y)` of the
+    /// current problem. Only the bounds that `x` touches *with* a multiplier of the right
+    /// sign and clear size enter the working set: at the satellites' degenerate vertices
+    /// the weakly active ones are what makes a working set read off an interior-point
+    /// solution dependent, and the primal path adds those it needs by its ratio test.
+    pub fn start_from(&mut self, data: &QpData, x: &[f64], y: &[f64]) {
+        let n = x.len();
+        let mut g = data.q.clone();
+        data.p_upper.sym_upper_mul_add(x, &mut g);
+        for k in 0..data.a_eq.v.len() {
+            g[data.a_eq.j[k]] += data.a_eq.v[k] * y[data.a_eq.i[k]];
+        }
+        let gmax = g.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let st: Vec<Status> = (0..n)
+            .map(|k| {
+                let (lb, ub) = (data.lb[k], data.ub[k]);
+                let tol = 1e-7 * (0.5 * (ub - lb)).min(1.0);
+                // μ = −g: positive at an upper bound, negative at a lower one.
+                let strong = 1e-6 * gmax;
+                if ub.is_finite() && ub - x[k] <= tol && -g[k] > strong {
+                    UPPER
+                } else if lb.is_finite() && x[k] - lb <= tol && g[k] > strong {
+                    LOWER
+                } else {
+                    FREE
+                }
+            })
+            .collect();
+        self.core.st = self.pre.free.iter().map(|&c| st[c]).collect();
+        for (k, &c) in self.pre.free.iter().enumerate() {
+            let s = self.core.st[k];
+            self.core.x[k] = if s == FREE {
+                x[c].clamp(self.core.lb[k], self.core.ub[k])
+            } else {
+                self.core.bound(k, s)
+            };
+        }
+        self.feasible = false;
+        self.dual_next = true;
+        if self.core.refactor().is_err() {
+            self.core.st = vec![FREE; self.core.n];
+            let _ = self.core.refactor();
+        }
     }
 
     /// Factorizations of `K₀` and solves with it since the backend was made.
@@ -1090,10 +1161,14 @@ impl QpBackend for ActiveSetQp {
         self.core.changes = 0;
         let max_changes = (2 * self.core.n + 50) as u32;
         let mut result;
-        if self.feasible {
+        if std::mem::take(&mut self.dual_next) {
+            // The dual method tests every bound it adds for dependence, so it may start
+            // from a working set read off another solver's solution.
+            result = self.core.solve(max_changes);
+        } else if self.feasible {
             let saved = (self.core.x.clone(), self.core.st.clone());
             result = self.core.solve_primal(max_changes);
-            if result.is_err() {
+            if result.is_err() && self.dual_allowed {
                 // Back to the last solution's working set for the dual method.
                 self.core.x = saved.0;
                 self.core.st = saved.1;
@@ -1111,15 +1186,16 @@ impl QpBackend for ActiveSetQp {
                 Ok(false) => Err(Fail::MaxIter),
                 Err(e) => Err(e),
             };
-            if result.is_err() {
+            if result.is_err() && self.dual_allowed {
                 self.core.st = saved;
+                self.core.changes = 0;
                 result = self
                     .core
                     .refactor()
                     .and_then(|()| self.core.solve(max_changes));
             }
         }
-        if let Err(Fail::Numerical(_)) = result {
+        if matches!(result, Err(Fail::Numerical(_))) && self.dual_allowed {
             // A working set inherited across linearizations can be (nearly) dependent for
             // the new matrices: start once more from the empty set.
             self.core.st = vec![FREE; self.core.n];
@@ -1167,10 +1243,14 @@ impl QpBackend for ActiveSetQp {
     }
 }
 
-/// The default backend: [`ActiveSetQp`], and Clarabel for any QP it cannot solve.
+/// [`ActiveSetQp`], and Clarabel for any QP it cannot solve.
 ///
 /// Clarabel is set up only when needed (then once per outer iteration), so the fast path
-/// pays nothing for the fallback but a copy of the data.
+/// pays nothing for the fallback but a copy of the data. After a fallback the next QP is
+/// tried once more with the active-set method, started from the bounds that Clarabel's
+/// solution holds with clear multipliers; if that fails too, Clarabel solves the rest of
+/// the outer iteration, and the next outer iteration skips the (slow, and here failing)
+/// dual method. Failed attempts so cost at most two per outer iteration.
 #[derive(Default)]
 pub struct ActiveSetWithFallback {
     fast: ActiveSetQp,
@@ -1178,6 +1258,22 @@ pub struct ActiveSetWithFallback {
     reference: ClarabelQp,
     reference_ready: bool,
     data: QpData,
+    mode: Mode,
+    /// Clarabel solved a QP since the last setup.
+    fell_back: bool,
+}
+
+/// Which backend the next solve of this outer iteration uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+enum Mode {
+    /// The active-set backend.
+    #[default]
+    Fast,
+    /// The active-set backend, once, from the working set of Clarabel's last solution;
+    /// if that fails, Clarabel for the rest of the outer iteration.
+    Retry,
+    /// Clarabel until the next setup.
+    Reference,
 }
 
 impl ActiveSetWithFallback {
@@ -1192,6 +1288,11 @@ impl QpBackend for ActiveSetWithFallback {
         validate(data)?;
         self.data.clone_from(data);
         self.reference_ready = false;
+        // After an outer iteration that needed Clarabel, the dual method (which is what
+        // failed) is skipped: the fast path gets one try from Clarabel's working set.
+        self.fast.allow_dual(!self.fell_back);
+        self.fell_back = false;
+        self.mode = Mode::Fast;
         self.fast_ready = match self.fast.setup(data) {
             Ok(()) => true,
             Err(e) => {
@@ -1208,13 +1309,22 @@ impl QpBackend for ActiveSetWithFallback {
     }
 
     fn solve(&mut self) -> QpSolution {
-        if self.fast_ready {
+        if self.fast_ready && self.mode != Mode::Reference {
             let sol = self.fast.solve();
             if sol.status.usable() {
+                self.mode = Mode::Fast;
                 return sol;
             }
             tracing::debug!(status = ?sol.status, "active-set QP failed; solving it with Clarabel");
         }
+        let reseed = self.mode == Mode::Fast;
+        self.mode = if self.mode == Mode::Fast {
+            Mode::Retry
+        } else {
+            Mode::Reference
+        };
+        self.fell_back = true;
+        self.fast.allow_dual(false);
         if self.reference_ready {
             self.reference.update_q(&self.data.q);
         } else if let Err(e) = self.reference.setup(&self.data) {
@@ -1231,6 +1341,9 @@ impl QpBackend for ActiveSetWithFallback {
         }
         let mut sol = self.reference.solve();
         sol.reference_fallback = true;
+        if reseed && sol.status.usable() {
+            self.fast.start_from(&self.data, &sol.x, &sol.y_eq);
+        }
         sol
     }
 
