@@ -30,6 +30,9 @@ enum Command {
         /// Run folder (default: runs/<scenario>-<time>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// QP backend, overriding the scenario's `mpc.qp_backend`.
+        #[arg(long, value_parser = ["clarabel", "active-set"])]
+        qp_backend: Option<String>,
     },
     /// Remove agents from a live run (they leave at the next step boundary).
     Remove {
@@ -52,6 +55,9 @@ enum Command {
         /// Steps per mode.
         #[arg(long, default_value_t = 5)]
         steps: u32,
+        /// QP backend, overriding the scenario's `mpc.qp_backend`.
+        #[arg(long, value_parser = ["clarabel", "active-set"])]
+        qp_backend: Option<String>,
     },
     /// Draw the run's figures again from its recorded files.
     Plot {
@@ -97,8 +103,10 @@ fn run() -> anyhow::Result<()> {
             in_process,
             steps,
             out,
+            qp_backend,
         } => {
-            let s = Scenario::load(&scenario)?;
+            let mut s = Scenario::load(&scenario)?;
+            override_backend(&mut s, qp_backend.as_deref());
             let opts = RunOptions {
                 steps,
                 out,
@@ -121,8 +129,13 @@ fn run() -> anyhow::Result<()> {
         Command::Traffic { run } => {
             print!("{}", dyncoop_launcher::traffic::table(&run)?);
         }
-        Command::Bench { scenario, steps } => {
-            let s = Scenario::load(&scenario)?;
+        Command::Bench {
+            scenario,
+            steps,
+            qp_backend,
+        } => {
+            let mut s = Scenario::load(&scenario)?;
+            override_backend(&mut s, qp_backend.as_deref());
             print!("{}", dyncoop_launcher::bench::compare_modes(&s, steps)?);
         }
         Command::Plot { run, relative_to } => {
@@ -144,4 +157,14 @@ fn run() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Apply `--qp-backend` (clap has already restricted it to the known names).
+fn override_backend(s: &mut Scenario, name: Option<&str>) {
+    use dyncoop_protocol::scenario::QpBackendKind;
+    match name {
+        Some("active-set") => s.mpc.qp_backend = QpBackendKind::ActiveSet,
+        Some("clarabel") => s.mpc.qp_backend = QpBackendKind::Clarabel,
+        _ => {}
+    }
 }

@@ -53,6 +53,13 @@ pub fn end_of_run(s: &Summary, dir: &Path) -> String {
         "  violations    input {viol_u:.2e} N, state {viol_x:.2e} (SI)"
     );
     let _ = writeln!(o, "  QP fallbacks  {}", s.qp_fallbacks);
+    if s.qp_backend_fallbacks > 0 {
+        let _ = writeln!(
+            o,
+            "  Clarabel for  {} QPs the active-set backend could not solve",
+            s.qp_backend_fallbacks
+        );
+    }
     for e in &s.events {
         let _ = writeln!(
             o,
