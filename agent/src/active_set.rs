@@ -262,7 +262,10 @@ impl Core {
         }
         let rowval: Vec<usize> = e.iter().map(|&(_, r, _)| r).collect();
         let same = match (&self.kkt, &self.fact) {
-            (Some(old), Some(_)) => old.colptr == colptr && old.rowval == rowval,
+            // The pivot signs (variables +, rows −) are fixed at the first factorization.
+            (Some(old), Some(_)) => {
+                n == self.n && m == self.m && old.colptr == colptr && old.rowval == rowval
+            }
             _ => false,
         };
         if !same {
@@ -886,7 +889,12 @@ impl Core {
                 }
             }
             let Some((k, _)) = worst else {
-                return Ok(());
+                for k in 0..n {
+                    if self.st[k] == FREE {
+                        self.x[k] = self.x[k].clamp(self.lb[k], self.ub[k]);
+                    }
+                }
+                return self.certify();
             };
             self.st[k] = FREE;
             self.toggle(k)?;
@@ -1108,6 +1116,11 @@ impl ActiveSetQp {
             self.core.st = vec![FREE; self.core.n];
             let _ = self.core.refactor();
         }
+        let mut warm = vec![FREE; n];
+        for (k, &c) in self.pre.free.iter().enumerate() {
+            warm[c] = self.core.st[k];
+        }
+        self.warm = warm;
     }
 
     /// Factorizations of `K₀` and solves with it since the backend was made.
@@ -1155,6 +1168,11 @@ impl QpBackend for ActiveSetQp {
         if self.pre.infeasible {
             return self.pre.infeasible_solution();
         }
+        if !self.ready {
+            let mut sol = self.pre.infeasible_solution();
+            sol.status = QpStatus::NumericalError;
+            return sol;
+        }
         let mut qr = Vec::new();
         self.pre.reduced_q(&self.q_full, &mut qr);
         self.core.q = qr;
@@ -1172,6 +1190,7 @@ impl QpBackend for ActiveSetQp {
                 // Back to the last solution's working set for the dual method.
                 self.core.x = saved.0;
                 self.core.st = saved.1;
+                self.core.changes = 0;
                 result = self
                     .core
                     .refactor()
@@ -1199,6 +1218,7 @@ impl QpBackend for ActiveSetQp {
             // A working set inherited across linearizations can be (nearly) dependent for
             // the new matrices: start once more from the empty set.
             self.core.st = vec![FREE; self.core.n];
+            self.core.changes = 0;
             result = self
                 .core
                 .refactor()
@@ -1238,8 +1258,12 @@ impl QpBackend for ActiveSetQp {
         (!self.warm.is_empty()).then(|| self.warm.clone())
     }
 
+    /// Also forgets how the last solves went, so that a step started from the same
+    /// working set takes the same path whatever came before (rolled-back steps).
     fn set_active_set(&mut self, s: Vec<i8>) {
         self.warm = s;
+        self.dual_next = false;
+        self.dual_allowed = true;
     }
 }
 
@@ -1352,6 +1376,8 @@ impl QpBackend for ActiveSetWithFallback {
     }
 
     fn set_active_set(&mut self, status: Vec<i8>) {
+        self.fell_back = false;
+        self.mode = Mode::Fast;
         self.fast.set_active_set(status)
     }
 }

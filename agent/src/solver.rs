@@ -357,11 +357,17 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             w[start..start + ylen].copy_from_slice(&p.cooperation_output);
         }
 
-        // The working set moves with the warm start: one stage earlier.
+        // The working set moves with the warm start: one stage earlier. It is always set
+        // (also to nothing), so the backend starts the step from this working set alone and
+        // a step solved again after a rollback takes the same path.
         if self.prev.is_some() {
-            if let Some(st) = self.qp.active_set().filter(|a| a.len() == n) {
-                self.qp.set_active_set(shift_status(&self.spec, &lay, &st));
-            }
+            let st = self
+                .qp
+                .active_set()
+                .filter(|a| a.len() == n)
+                .map(|st| shift_status(&self.spec, &lay, &st))
+                .unwrap_or_default();
+            self.qp.set_active_set(st);
         }
         let nlp = self.nlp(x0);
         let candidate = w.clone();
