@@ -38,7 +38,8 @@
 //! iterative refinement against the exact (`δ = 0`) system removes its effect.
 
 use crate::qp::{
-    validate, ClarabelQp, Presolved, QpBackend, QpData, QpSetupError, QpSolution, QpStatus,
+    bound_scale, validate, ClarabelQp, Presolved, QpBackend, QpData, QpSetupError, QpSolution,
+    QpStatus,
 };
 use clarabel::algebra::CscMatrix;
 use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
@@ -78,8 +79,6 @@ const UPPER: Status = 1;
 /// Column-compressed sparse matrix (rows sorted within each column).
 #[derive(Debug, Clone, Default)]
 struct Csc {
-    #[allow(dead_code)]
-    rows: usize,
     colptr: Vec<usize>,
     rowval: Vec<usize>,
     nzval: Vec<f64>,
@@ -88,7 +87,6 @@ struct Csc {
 impl Csc {
     fn from_clarabel(m: CscMatrix<f64>) -> Self {
         Csc {
-            rows: m.m,
             colptr: m.colptr,
             rowval: m.rowval,
             nzval: m.nzval,
@@ -159,6 +157,9 @@ struct Core {
     /// Current working set.
     st: Vec<Status>,
     items: Vec<Item>,
+    /// The border column `V` of each item (KKT coordinates), kept so solves need not
+    /// rebuild it.
+    v: Vec<Vec<(usize, f64)>>,
     /// `K₀⁻¹ V` per item.
     z: Vec<Vec<f64>>,
     /// Schur complement `D − Vᵀ K₀⁻¹ V`.
@@ -222,7 +223,7 @@ impl Core {
                 }
             }
         }
-        let p = csc_from_sorted(n, n, t);
+        let p = csc_from_sorted(n, t);
         let a = Csc::from_clarabel(a);
         let mut p_diag = vec![0.0; n];
         for j in 0..n {
@@ -275,16 +276,7 @@ impl Core {
         self.kkt_vals = vec![0.0; rowval.len()];
         self.all_idx = (0..rowval.len()).collect();
         self.kkt = Some(CscMatrix::new(nk, nk, colptr, rowval, vec![0.0; e.len()]));
-        self.scale = (0..n)
-            .map(|k| {
-                let h = 0.5 * (ub[k] - lb[k]);
-                if h.is_finite() && h > 0.0 {
-                    h.min(1.0)
-                } else {
-                    1.0
-                }
-            })
-            .collect();
+        self.scale = (0..n).map(|k| bound_scale(lb[k], ub[k])).collect();
         self.n = n;
         self.m = m;
         self.p = p;
@@ -411,6 +403,7 @@ impl Core {
         self.factorizations += 1;
         self.st0.clone_from(&self.st);
         self.items.clear();
+        self.v.clear();
         self.z.clear();
         self.s = DMatrix::zeros(0, 0);
         self.s_lu = None;
@@ -456,9 +449,13 @@ impl Core {
             .position(|&it| matches!(it, Item::Fix(j) | Item::Release(j) if j == k))
         {
             self.items.remove(pos);
+            self.v.remove(pos);
             self.z.remove(pos);
-            self.s = self.s.clone().remove_row(pos).remove_column(pos);
-            return self.factor_s();
+            self.s = std::mem::take(&mut self.s)
+                .remove_row(pos)
+                .remove_column(pos);
+            self.factor_s();
+            return Ok(());
         }
         if self.items.len() >= MAX_BORDER {
             return self.refactor();
@@ -475,28 +472,24 @@ impl Core {
         }
         self.k0_solve(&mut zc);
         let nb = self.items.len();
-        let mut s = self.s.clone().resize(nb + 1, nb + 1, 0.0);
-        for (b, &itb) in self.items.iter().enumerate() {
+        let mut s = std::mem::take(&mut self.s).resize(nb + 1, nb + 1, 0.0);
+        for (b, (&itb, vb)) in self.items.iter().zip(&self.v).enumerate() {
             // Vᵀ K₀⁻¹ V is symmetric; take the new column against the old items' V.
-            let vb = self.v_col(itb);
             let val = self.d_entry(itb, it) - vb.iter().map(|&(r, x)| x * zc[r]).sum::<f64>();
             s[(b, nb)] = val;
             s[(nb, b)] = val;
         }
         s[(nb, nb)] = self.d_entry(it, it) - v.iter().map(|&(r, x)| x * zc[r]).sum::<f64>();
         self.items.push(it);
+        self.v.push(v);
         self.z.push(zc);
         self.s = s;
-        self.factor_s()
+        self.factor_s();
+        Ok(())
     }
 
-    fn factor_s(&mut self) -> Result<(), Fail> {
-        self.s_lu = if self.items.is_empty() {
-            None
-        } else {
-            Some(self.s.clone().lu())
-        };
-        Ok(())
+    fn factor_s(&mut self) {
+        self.s_lu = (!self.items.is_empty()).then(|| self.s.clone().lu());
     }
 
     /// Solve the bordered, regularized system for KKT right-hand side `r` (length `n+m`,
@@ -506,8 +499,8 @@ impl Core {
         if self.items.is_empty() {
             return Ok(());
         }
-        for (a, &it) in self.items.iter().enumerate() {
-            t[a] -= self.v_col(it).iter().map(|&(k, v)| v * r[k]).sum::<f64>();
+        for (ta, va) in t.iter_mut().zip(&self.v) {
+            *ta -= va.iter().map(|&(k, v)| v * r[k]).sum::<f64>();
         }
         let lu = self.s_lu.as_ref().expect("border factored");
         let mut tv = nalgebra::DVector::from_column_slice(t);
@@ -774,7 +767,6 @@ impl Core {
 
     /// Goldfarb–Idnani from the current working set.
     fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
-        let n = self.n;
         loop {
             // Verify on an exact solve of the working set; the steps in between move the
             // iterate along inexact directions.
@@ -790,8 +782,13 @@ impl Core {
                 self.add_bound(j, side, max_changes)?;
             }
         }
-        // Free variables may sit outside their bounds by up to the primal tolerance.
-        for k in 0..n {
+        self.finish()
+    }
+
+    /// Clip the free variables into their bounds (they may sit outside by up to the primal
+    /// tolerance) and certify the result.
+    fn finish(&mut self) -> Result<(), Fail> {
+        for k in 0..self.n {
             if self.st[k] == FREE {
                 self.x[k] = self.x[k].clamp(self.lb[k], self.ub[k]);
             }
@@ -889,12 +886,7 @@ impl Core {
                 }
             }
             let Some((k, _)) = worst else {
-                for k in 0..n {
-                    if self.st[k] == FREE {
-                        self.x[k] = self.x[k].clamp(self.lb[k], self.ub[k]);
-                    }
-                }
-                return self.certify();
+                return self.finish();
             };
             self.st[k] = FREE;
             self.toggle(k)?;
@@ -1008,7 +1000,7 @@ impl Core {
     }
 }
 
-fn csc_from_sorted(rows: usize, cols: usize, mut t: Vec<(usize, usize, f64)>) -> Csc {
+fn csc_from_sorted(cols: usize, mut t: Vec<(usize, usize, f64)>) -> Csc {
     // (col, row, value) → CSC with duplicates summed.
     t.sort_by_key(|&(c, r, _)| (c, r));
     let mut colptr = vec![0usize; cols + 1];
@@ -1029,7 +1021,6 @@ fn csc_from_sorted(rows: usize, cols: usize, mut t: Vec<(usize, usize, f64)>) ->
         colptr[c + 1] += colptr[c];
     }
     Csc {
-        rows,
         colptr,
         rowval,
         nzval,
@@ -1073,11 +1064,11 @@ impl ActiveSetQp {
         self.dual_allowed = yes;
     }
 
-    /// Start the next solve's primal path at another solver's solution `(x, y)` of the
-    /// current problem. Only the bounds that `x` touches *with* a multiplier of the right
-    /// sign and clear size enter the working set: at the satellites' degenerate vertices
-    /// the weakly active ones are what makes a working set read off an interior-point
-    /// solution dependent, and the primal path adds those it needs by its ratio test.
+    /// Start the next solve from the working set of another solver's solution `(x, y)` of
+    /// the current problem, with the dual method (which tests what it adds for dependence).
+    /// Only the bounds that `x` touches *with* a multiplier of the right sign and clear size
+    /// enter: at the satellites' degenerate vertices the weakly active ones are what makes
+    /// a working set read off an interior-point solution dependent.
     pub fn start_from(&mut self, data: &QpData, x: &[f64], y: &[f64]) {
         let n = x.len();
         let mut g = data.q.clone();
@@ -1089,7 +1080,7 @@ impl ActiveSetQp {
         let st: Vec<Status> = (0..n)
             .map(|k| {
                 let (lb, ub) = (data.lb[k], data.ub[k]);
-                let tol = 1e-7 * (0.5 * (ub - lb)).min(1.0);
+                let tol = 1e-7 * bound_scale(lb, ub);
                 // μ = −g: positive at an upper bound, negative at a lower one.
                 let strong = 1e-6 * gmax;
                 if ub.is_finite() && ub - x[k] <= tol && -g[k] > strong {
@@ -1102,21 +1093,18 @@ impl ActiveSetQp {
             })
             .collect();
         self.core.st = self.pre.free.iter().map(|&c| st[c]).collect();
-        for (k, &c) in self.pre.free.iter().enumerate() {
-            let s = self.core.st[k];
-            self.core.x[k] = if s == FREE {
-                x[c].clamp(self.core.lb[k], self.core.ub[k])
-            } else {
-                self.core.bound(k, s)
-            };
-        }
         self.feasible = false;
         self.dual_next = true;
         if self.core.refactor().is_err() {
             self.core.st = vec![FREE; self.core.n];
             let _ = self.core.refactor();
         }
-        let mut warm = vec![FREE; n];
+        self.store_warm(n);
+    }
+
+    /// Keep the core's working set in the original variables' indices.
+    fn store_warm(&mut self, n_full: usize) {
+        let mut warm = vec![FREE; n_full];
         for (k, &c) in self.pre.free.iter().enumerate() {
             warm[c] = self.core.st[k];
         }
@@ -1240,11 +1228,7 @@ impl QpBackend for ActiveSetQp {
             let _ = self.core.refactor();
         }
         let (x, y_eq) = self.pre.recover(&self.core.x, &self.core.y, &self.q_full);
-        let mut warm = vec![FREE; self.q_full.len()];
-        for (k, &c) in self.pre.free.iter().enumerate() {
-            warm[c] = self.core.st[k];
-        }
-        self.warm = warm;
+        self.store_warm(self.q_full.len());
         QpSolution {
             status,
             x,

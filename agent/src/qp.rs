@@ -115,6 +115,17 @@ pub(crate) fn validate(data: &QpData) -> Result<(), QpSetupError> {
     Ok(())
 }
 
+/// A variable's natural size for scaling and tolerances: the half-width of its bound
+/// interval, capped at 1 (1 for unbounded or one-sided variables).
+pub(crate) fn bound_scale(lb: f64, ub: f64) -> f64 {
+    let half = 0.5 * (ub - lb);
+    if half.is_finite() && half > 0.0 {
+        half.min(1.0)
+    } else {
+        1.0
+    }
+}
+
 /// A presolved QP: fixed variables and singleton rows eliminated (see [`ClarabelQp`]).
 #[derive(Default, Clone)]
 pub(crate) struct Presolved {
@@ -389,16 +400,7 @@ impl QpBackend for ClarabelQp {
         let pre = Presolved::new(data);
         let red = pre.reduced(data);
         let nr = pre.free.len();
-        let d: Vec<f64> = (0..nr)
-            .map(|k| {
-                let half = 0.5 * (red.ub[k] - red.lb[k]);
-                if half.is_finite() && half > 0.0 {
-                    half.min(1.0)
-                } else {
-                    1.0
-                }
-            })
-            .collect();
+        let d: Vec<f64> = (0..nr).map(|k| bound_scale(red.lb[k], red.ub[k])).collect();
         // Rows: kept equalities (zero cone), then finite bounds (non-negative cone).
         let mut a = Triplets::new(0, nr);
         for k in 0..red.a.v.len() {

@@ -67,11 +67,8 @@ fn local_qp(c: &mut Criterion) {
     let mut k = 0usize;
     g.bench_function("clarabel_update_q_and_solve", |b| {
         b.iter(|| {
-            // A different linear term each time, as ADMM's multipliers move.
             k += 1;
-            for (i, v) in q.iter_mut().enumerate() {
-                *v = data.q[i] + 1e-3 * (((i + k) % 7) as f64 - 3.0);
-            }
+            perturb(&mut q, &data.q, k);
             qp.update_q(&q);
             qp.solve()
         })
@@ -91,14 +88,19 @@ fn local_qp(c: &mut Criterion) {
     g.bench_function("active_set_update_q_and_solve", |b| {
         b.iter(|| {
             k += 1;
-            for (i, v) in q.iter_mut().enumerate() {
-                *v = data.q[i] + 1e-3 * (((i + k) % 7) as f64 - 3.0);
-            }
+            perturb(&mut q, &data.q, k);
             fast.update_q(&q);
             fast.solve()
         })
     });
     g.finish();
+}
+
+/// A different linear term for each iteration, as ADMM's multipliers move.
+fn perturb(q: &mut [f64], base: &[f64], k: usize) {
+    for (i, v) in q.iter_mut().enumerate() {
+        *v = base[i] + 1e-3 * (((i + k) % 7) as f64 - 3.0);
+    }
 }
 
 fn mpc_step(c: &mut Criterion) {

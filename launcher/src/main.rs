@@ -105,8 +105,7 @@ fn run() -> anyhow::Result<()> {
             out,
             qp_backend,
         } => {
-            let mut s = Scenario::load(&scenario)?;
-            override_backend(&mut s, qp_backend.as_deref());
+            let s = load_with_backend(&scenario, qp_backend.as_deref())?;
             let opts = RunOptions {
                 steps,
                 out,
@@ -134,8 +133,7 @@ fn run() -> anyhow::Result<()> {
             steps,
             qp_backend,
         } => {
-            let mut s = Scenario::load(&scenario)?;
-            override_backend(&mut s, qp_backend.as_deref());
+            let s = load_with_backend(&scenario, qp_backend.as_deref())?;
             print!("{}", dyncoop_launcher::bench::compare_modes(&s, steps)?);
         }
         Command::Plot { run, relative_to } => {
@@ -159,12 +157,15 @@ fn run() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Apply `--qp-backend` (clap has already restricted it to the known names).
-fn override_backend(s: &mut Scenario, name: Option<&str>) {
+/// Load a scenario and apply `--qp-backend` (clap has already restricted it to the known
+/// names).
+fn load_with_backend(path: &std::path::Path, backend: Option<&str>) -> anyhow::Result<Scenario> {
     use dyncoop_protocol::scenario::QpBackendKind;
-    match name {
+    let mut s = Scenario::load(path)?;
+    match backend {
         Some("active-set") => s.mpc.qp_backend = QpBackendKind::ActiveSet,
         Some("clarabel") => s.mpc.qp_backend = QpBackendKind::Clarabel,
         _ => {}
     }
+    Ok(s)
 }
