@@ -1,41 +1,43 @@
-//! A warm-started dual active-set QP backend (Goldfarb–Idnani on variable bounds) over a
-//! sparse KKT system whose pattern never changes.
+//! A warm-started primal active-set QP backend with a proximal method of multipliers for
+//! the equality rows, over a sparse KKT system whose pattern never changes.
 //!
 //! The problem is [`QpData`]'s `min ½xᵀPx + qᵀx, A x = b, lb ≤ x ≤ ub` with `P ≻ 0` (the
 //! ADMM proximal term makes every local QP strongly convex). It is first reduced by the same
-//! presolve as the Clarabel backend (fixed variables and singleton rows), so the kept
-//! equality rows have full rank.
+//! presolve as the Clarabel backend (fixed variables and singleton rows).
 //!
-//! **Why a dual method.** The end satellites' optima are degenerate vertices: nearly all
-//! thrust bounds are active and the rest are pinned by the terminal conditions. A primal
-//! active-set method needs a feasible start, and a primal-dual (semismooth) one chattered
-//! there. The Goldfarb–Idnani method needs neither: it starts from any working set whose
-//! manifold minimizer has multipliers of the right sign, adds one violated bound at a time,
-//! and when a bound is linearly dependent on the working set (the direction does not move
-//! the variable) it takes a pure dual step that drops a bound instead. Every working set it
-//! forms is therefore linearly independent, and for strictly convex problems each step
-//! raises the dual objective, so it cannot cycle (up to round-off, which an iteration cap
-//! catches; the caller then falls back to Clarabel).
+//! **Why multipliers for the equalities.** The end satellites' optima are degenerate
+//! vertices: nearly all thrust bounds are active and the rest are pinned by the terminal
+//! conditions, so a working set of bounds plus equality rows is easily (nearly) linearly
+//! dependent, and every exact active-set method then has to detect and repair dependence
+//! in finite precision (an earlier Goldfarb–Idnani version of this backend failed exactly
+//! there on the paper's horizon). Here the equalities are instead handled by the proximal
+//! method of multipliers (as in QPALM and PIQP): for a multiplier estimate `ŷ` the inner
+//! problem
 //!
-//! **Three paths.** Inside ADMM (same constraints, new `q`): a primal active-set pass from
-//! the previous solution, which is feasible. After a new linearization: the manifold
-//! minimizer of the carried-over working set, with violated bounds fixed for a few rounds,
-//! as a feasible start for the primal pass. When that fails: the dual method from the
-//! carried-over set, then from the empty set.
+//! `min ½xᵀPx + qᵀx + ŷᵀ(Ax − b) + ½‖Ax − b‖²_{M⁻¹}, lb ≤ x ≤ ub`
+//!
+//! has bounds only and a positive definite Hessian, so *every* working set is admissible
+//! and the primal active-set method on it cannot meet dependence. Its solution gives
+//! `y = ŷ + M⁻¹(Ax − b)`; the outer loop sets `ŷ ← y` until `Ax = b` holds to the
+//! certification tolerance. With a fixed working set the outer loop is iterative
+//! refinement of the regularized KKT system toward the exact one, so on a well-posed set it
+//! converges in a few back-substitutions; on a degenerate one it moves the multipliers
+//! until a bound is released or added.
 //!
 //! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
-//! mostly stays the same (91–100 % of consecutive QPs): starting from the previous working
-//! set, a solve is usually one KKT solve and a check. Across outer iterations the matrices
-//! change but the working set is kept; across steps the caller shifts it by one stage.
+//! mostly stays the same (91–100 % of consecutive QPs): starting from the previous solution,
+//! its working set and its multipliers, a solve is usually a few KKT back-substitutions and a
+//! ratio test. Across outer iterations the matrices change but the working set and the
+//! multipliers are kept; across steps the caller shifts the working set by one stage.
 //!
-//! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −δI]` is the KKT matrix with the working set `W₀`
-//! of the last factorization eliminated (rows and columns of fixed variables replaced by
-//! identity rows), factored by QDLDL. Its pattern is the same for every working set, so the
-//! ordering and symbolic analysis are reused and only the numbers are refactored. Changes
-//! of the working set since `W₀` are a border `[K₀ V; Vᵀ D]` solved through a small dense
-//! Schur complement; when the border grows past [`MAX_BORDER`] the matrix is refactored.
-//! The small static `δ` makes `K₀` quasi-definite (so any symmetric ordering factors);
-//! iterative refinement against the exact (`δ = 0`) system removes its effect.
+//! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −μI]` is the equilibrated, regularized KKT matrix
+//! with the working set `W₀` of the last factorization eliminated (rows and columns of
+//! fixed variables replaced by identity rows), factored by QDLDL. `μ` is the penalty `M` in
+//! equilibrated units; it also makes `K₀` quasi-definite, so any symmetric ordering
+//! factors. Its pattern is the same for every working set, so the ordering and symbolic
+//! analysis are reused and only the numbers are refactored. Changes of the working set
+//! since `W₀` are a border `[K₀ V; Vᵀ D]` solved through a small dense Schur complement;
+//! when the border grows past [`MAX_BORDER`] the matrix is refactored.
 
 use crate::qp::{
     bound_scale, validate, ClarabelQp, Presolved, QpBackend, QpData, QpSetupError, QpSolution,
@@ -47,28 +49,36 @@ use nalgebra::DMatrix;
 
 /// Border size at which `K₀` is refactored with the current working set.
 pub const MAX_BORDER: usize = 40;
-/// Static regularization of the equality block of `K₀`.
-const DELTA: f64 = 1e-12;
+/// Initial penalty of the equality rows (`μ`, in the equilibrated KKT matrix's units). The
+/// multipliers' error shrinks by about `μ/(μ + σ)` per outer iteration for a curvature `σ`
+/// of the dual, and at degenerate vertices `σ` can be tiny: a solve whose residual does not
+/// fall by [`MIN_PROGRESS`] per outer iteration divides `μ` by [`PENALTY_STEP`], down to
+/// [`MIN_PENALTY`] (where the factors of `K₀` still keep most of their digits).
+const PENALTY: f64 = 1e-8;
+const PENALTY_STEP: f64 = 100.0;
+const MIN_PENALTY: f64 = 1e-12;
+const MIN_PROGRESS: f64 = 0.1;
 /// A bound is violated beyond this fraction of its scale (half-width, at most 1).
 const TOL_PRIMAL: f64 = 1e-9;
 /// A multiplier has the wrong sign beyond this fraction of `1 + ‖q‖∞`.
 const TOL_DUAL: f64 = 1e-10;
-/// Refinement stops at this relative residual of the exact KKT system.
-const TOL_REFINE: f64 = 1e-15;
+/// Refinement stops at this relative residual of the (regularized) KKT system.
+const TOL_REFINE: f64 = 1e-14;
 /// A solve whose refinement stalls above this relative residual fails (the answer is
 /// certified separately against the KKT conditions at the end, see [`TOL_KKT`]).
 const TOL_ACCEPT: f64 = 1e-8;
 /// Refinement steps before a KKT solve is declared inaccurate.
-const MAX_REFINE: usize = 12;
+const MAX_REFINE: usize = 6;
 /// A solution is returned only if its equality residual and stationarity error are below
 /// this, relative to the size of the terms (the acceptance bound is 1e-9).
 pub const TOL_KKT: f64 = 1e-10;
-/// Rounds of fixing violated bounds when looking for a feasible start.
-const PHASE_ONE_ROUNDS: usize = 4;
-/// Bounds added between two verification solves.
-const VERIFY_EVERY: usize = 8;
-/// `|z_j|·P_jj` below this means the bound is linearly dependent on the working set.
-const TOL_DEPENDENT: f64 = 1e-12;
+/// Relative equality residual at which the outer loop stops: the residual is priced by
+/// multipliers of up to ~1e6 in the objective, so it is driven to round-off.
+const TOL_EQ: f64 = 1e-16;
+/// Below this relative residual a slow outer iteration means round-off, not a small `μ`.
+const TOL_EQ_FLOOR: f64 = 1e-13;
+/// Multiplier updates before a solve is given up.
+const MAX_OUTER: u32 = 60;
 
 /// Variable status: at its lower bound, free, or at its upper bound.
 pub type Status = i8;
@@ -150,6 +160,10 @@ struct Core {
     all_idx: Vec<usize>,
     /// Ruiz equilibration of the KKT matrix: `K₀` is factored as `D K₀ D`.
     equil: Vec<f64>,
+    /// The penalty `μ` of the equality rows in equilibrated units, and `M` per row in the
+    /// problem's units (`μ / d_r²`).
+    pen: f64,
+    m_reg: Vec<f64>,
     fact: Option<QDLDLFactorisation<f64>>,
     /// Working set at the factorization (only free/fixed matters).
     st0: Vec<Status>,
@@ -170,8 +184,9 @@ struct Core {
     y: Vec<f64>,
     /// Signed bound multipliers: `Px + q + Aᵀy + μ = 0`; `μ ≥ 0` at upper, `≤ 0` at lower.
     mu: Vec<f64>,
-    /// Active-set changes and KKT solves of the last solve.
+    /// Active-set changes and multiplier updates of the last solve.
     changes: u32,
+    outer: u32,
     factorizations: u32,
     k0_solves: u64,
     work: Vec<f64>,
@@ -183,14 +198,13 @@ enum KktSrc {
     P { i: usize, j: usize, k: usize },
     /// `A` entry at nz index `k`, column (variable) `c`.
     A { c: usize, k: usize },
-    /// `−δ` on the equality block.
+    /// `−μ` on the equality block.
     Reg,
 }
 
 /// Why a solve could not finish.
 #[derive(Debug)]
 enum Fail {
-    Infeasible,
     Numerical(&'static str),
     MaxIter,
 }
@@ -285,8 +299,11 @@ impl Core {
         self.lb = lb;
         self.ub = ub;
         self.p_diag = p_diag;
+        // A new linearization's step starts at zero; its multipliers are the last ones.
         self.x = vec![0.0; n];
-        self.y = vec![0.0; m];
+        if self.y.len() != m {
+            self.y = vec![0.0; m];
+        }
         self.mu = vec![0.0; n];
         self.work = vec![0.0; nk];
         self.equilibrate();
@@ -335,6 +352,22 @@ impl Core {
             }
         }
         self.equil = d;
+        self.set_penalty(if self.pen > 0.0 { self.pen } else { PENALTY });
+    }
+
+    /// Set `μ` (the caller refactors).
+    fn set_penalty(&mut self, pen: f64) {
+        let n = self.n;
+        self.pen = pen;
+        self.m_reg = (0..self.m)
+            .map(|r| pen / (self.equil[n + r] * self.equil[n + r]))
+            .collect();
+    }
+
+    fn eq_residual(&self) -> f64 {
+        let mut ax = vec![0.0; self.m];
+        self.a.mul_add(&self.x, &mut ax);
+        (0..self.m).fold(0.0f64, |a, r| a.max((ax[r] - self.b[r]).abs()))
     }
 
     /// `r ← K₀⁻¹ r` through the equilibrated factors.
@@ -373,7 +406,7 @@ impl Core {
                         self.equil[self.n + r] * self.a.nzval[k] * self.equil[c]
                     }
                 }
-                KktSrc::Reg => -DELTA,
+                KktSrc::Reg => -self.pen,
             };
         }
         match self.fact.as_mut() {
@@ -563,10 +596,10 @@ impl Core {
         res
     }
 
-    /// Solve the exact (`δ = 0`) KKT system of the working set,
-    /// `P_FF dx_F + A_Fᵀ y = rx_F`, `A_F dx_F = ry`, by iterative refinement of the
-    /// regularized bordered solve. `exact = false` (search directions, which the next
-    /// verification solve corrects) stops after one refinement step.
+    /// Solve the regularized KKT system of the working set,
+    /// `P_FF dx_F + A_Fᵀ y = rx_F`, `A_F dx_F − M y = ry`, by the bordered solve and
+    /// iterative refinement (which recovers the digits the border's Schur complement and
+    /// the factors lose). `exact = false` stops after one refinement step.
     fn kkt_solve(
         &mut self,
         rx: &[f64],
@@ -635,7 +668,8 @@ impl Core {
         }
     }
 
-    /// Residual of the exact working-set system (zero at fixed rows).
+    /// Residual of the regularized working-set system (zero at fixed rows):
+    /// `rx − P dx − Aᵀy` on free rows and `ry − A dx + M y`.
     /// Also returns the size of the terms that enter it, against which it is measured.
     fn residual(&self, rx: &[f64], ry: &[f64], dx: &[f64], y: &[f64]) -> (Vec<f64>, Vec<f64>, f64) {
         let (n, m) = (self.n, self.m);
@@ -651,8 +685,9 @@ impl Core {
             }
         }
         let mut res_y = ry.to_vec();
-        for r in ry {
-            scale = scale.max(r.abs());
+        for r in 0..m {
+            scale = scale.max(ry[r].abs());
+            res_y[r] += self.m_reg[r] * y[r];
         }
         for k in 0..n {
             if dx[k] != 0.0 {
@@ -661,7 +696,6 @@ impl Core {
                 }
             }
         }
-        debug_assert_eq!(res_y.len(), m);
         (res_x, res_y, scale)
     }
 
@@ -673,8 +707,9 @@ impl Core {
         }
     }
 
-    /// The minimizer on the working set's manifold, with its multipliers.
-    fn fresh_solve(&mut self) -> Result<(), Fail> {
+    /// The minimizer of the inner problem for multiplier estimate `ŷ` on the working set's
+    /// manifold, with its multipliers `y = ŷ + M⁻¹(Ax − b)`.
+    fn fresh_solve(&mut self, yhat: &[f64]) -> Result<(), Fail> {
         let n = self.n;
         let mut x_fix = vec![0.0; n];
         for k in 0..n {
@@ -688,7 +723,9 @@ impl Core {
         for k in 0..n {
             rx[k] -= px[k];
         }
-        let mut ry = self.b.clone();
+        let mut ry: Vec<f64> = (0..self.m)
+            .map(|r| self.b[r] - self.m_reg[r] * yhat[r])
+            .collect();
         for k in 0..n {
             if x_fix[k] != 0.0 {
                 for (r, a) in self.a.col(k) {
@@ -722,83 +759,20 @@ impl Core {
         TOL_DUAL * (1.0 + self.q.iter().fold(0.0f64, |a, v| a.max(v.abs())))
     }
 
-    /// Drop every bound whose multiplier has the wrong sign, until none has.
-    fn restore_dual_feasibility(&mut self, max_changes: u32) -> Result<(), Fail> {
-        let tol = self.tol_dual();
-        loop {
-            let wrong: Vec<usize> = (0..self.n)
-                .filter(|&k| self.st[k] != FREE && (self.st[k] as f64) * self.mu[k] < -tol)
-                .collect();
-            if wrong.is_empty() {
-                return Ok(());
-            }
-            for k in wrong {
-                self.st[k] = FREE;
-                self.toggle(k)?;
-                self.changes += 1;
-            }
-            if self.changes > max_changes {
-                return Err(Fail::MaxIter);
-            }
-            self.fresh_solve()?;
-        }
-    }
-
-    /// The most violated bound of a free variable (relative to its scale).
-    fn most_violated(&self) -> Option<(usize, Status)> {
-        let mut best: Option<(usize, Status, f64)> = None;
-        for k in 0..self.n {
-            if self.st[k] != FREE {
-                continue;
-            }
-            let (over, under) = (self.x[k] - self.ub[k], self.lb[k] - self.x[k]);
-            let (v, side) = if over > under {
-                (over, UPPER)
-            } else {
-                (under, LOWER)
-            };
-            let rel = v / self.scale[k];
-            if rel > TOL_PRIMAL && best.is_none_or(|b| rel > b.2) {
-                best = Some((k, side, rel));
-            }
-        }
-        best.map(|(k, s, _)| (k, s))
-    }
-
-    /// Goldfarb–Idnani from the current working set.
-    fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
-        loop {
-            // Verify on an exact solve of the working set; the steps in between move the
-            // iterate along inexact directions.
-            self.fresh_solve()?;
-            self.restore_dual_feasibility(max_changes)?;
-            if self.most_violated().is_none() {
-                break;
-            }
-            for _ in 0..VERIFY_EVERY {
-                let Some((j, side)) = self.most_violated() else {
-                    break;
-                };
-                self.add_bound(j, side, max_changes)?;
-            }
-        }
-        self.finish()
-    }
-
     /// Clip the free variables into their bounds (they may sit outside by up to the primal
-    /// tolerance) and certify the result.
-    fn finish(&mut self) -> Result<(), Fail> {
+    /// tolerance) and put the fixed ones on theirs.
+    fn clip(&mut self) {
         for k in 0..self.n {
-            if self.st[k] == FREE {
-                self.x[k] = self.x[k].clamp(self.lb[k], self.ub[k]);
-            }
+            self.x[k] = match self.st[k] {
+                FREE => self.x[k].clamp(self.lb[k], self.ub[k]),
+                side => self.bound(k, side),
+            };
         }
-        self.certify()
     }
 
-    /// Check the KKT conditions of the final point; the multipliers' signs were checked
-    /// by the last verification.
-    fn certify(&self) -> Result<(), Fail> {
+    /// Check the KKT conditions of the final point (the multipliers' signs were checked by
+    /// the inner solve); returns the equality residual relative to the size of its terms.
+    fn certify(&self) -> Result<f64, Fail> {
         let (n, m) = (self.n, self.m);
         let mut g = self.q.clone();
         self.p.mul_add(&self.x, &mut g);
@@ -820,21 +794,63 @@ impl Core {
             bscale = bscale.max(self.b[r].abs()).max(ax[r].abs());
         }
         if stat <= TOL_KKT * scale && eq <= TOL_KKT * bscale {
-            Ok(())
+            Ok(eq / bscale)
         } else {
             Err(Fail::Numerical("KKT conditions not met"))
         }
     }
 
-    /// Primal active-set method from the current point, which must be feasible (the
-    /// previous solution of a QP with the same constraints: inside ADMM only `q` changes).
-    /// Every change it makes is one the new optimum needs, where the dual method would
-    /// first drop every bound whose multiplier turned and then add most of them back.
-    fn solve_primal(&mut self, max_changes: u32) -> Result<(), Fail> {
+    /// The proximal method of multipliers from the current point, working set and
+    /// multipliers (any of them may be stale: the point is clipped into the bounds first).
+    fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
+        self.clip();
+        self.outer = 0;
+        let mut last = f64::INFINITY;
+        let mut aa = Anderson::new((0..self.m).map(|r| 1.0 / self.equil[self.n + r]).collect());
+        loop {
+            let yhat = self.y.clone();
+            let changes = self.changes;
+            self.inner(&yhat, max_changes)?;
+            self.clip();
+            self.outer += 1;
+            let eq = self.eq_residual();
+            // Certified is not yet done: the residual is priced by the multipliers in the
+            // objective, so it is driven to round-off unless that stops paying.
+            let slow = eq > MIN_PROGRESS * last;
+            let rel = match self.certify() {
+                Ok(rel) if rel <= TOL_EQ || self.outer >= MAX_OUTER => return Ok(()),
+                // Round-off: the next update would not pay.
+                Ok(rel) if slow && rel <= TOL_EQ_FLOOR => return Ok(()),
+                Err(_) if self.outer >= MAX_OUTER => return Err(Fail::MaxIter),
+                Ok(rel) => rel,
+                Err(_) => f64::INFINITY,
+            };
+            last = eq;
+            if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY {
+                self.set_penalty((self.pen / PENALTY_STEP).max(MIN_PENALTY));
+                self.refactor()?;
+                aa.clear();
+                continue;
+            }
+            // With the working set unchanged, the update ŷ → y is an affine map whose slow
+            // modes (the degenerate directions) Anderson acceleration removes.
+            if self.changes != changes {
+                aa.clear();
+            }
+            aa.push(&yhat, &self.y);
+            aa.extrapolate(&mut self.y);
+        }
+    }
+
+    /// Primal active-set method on the inner (bound-constrained, strictly convex) problem
+    /// for `ŷ`, from the current point, which lies within the bounds. Bounds are always
+    /// linearly independent and the inner Hessian `P + AᵀM⁻¹A` is positive definite, so
+    /// every working set it forms is admissible.
+    fn inner(&mut self, yhat: &[f64], max_changes: u32) -> Result<(), Fail> {
         let n = self.n;
         loop {
             let x_prev = self.x.clone();
-            self.fresh_solve()?;
+            self.fresh_solve(yhat)?;
             // Ratio test along x_prev → manifold minimizer; ties go to the lowest index.
             let mut alpha = 1.0;
             let mut block: Option<(usize, Status)> = None;
@@ -842,14 +858,13 @@ impl Core {
                 if self.st[k] != FREE {
                     continue;
                 }
-                let p = self.x[k] - x_prev[k];
                 // A bound the full step crosses by less than the primal tolerance does not
-                // block (the end clips to it): such crossings are round-off, and a bound
-                // added for them can be dependent on the working set.
+                // block (the clip at the end puts the variable on it).
                 let tol = TOL_PRIMAL * self.scale[k];
                 if self.x[k] <= self.ub[k] + tol && self.x[k] >= self.lb[k] - tol {
                     continue;
                 }
+                let p = self.x[k] - x_prev[k];
                 let (room, side) = if p > 0.0 {
                     (self.ub[k] - x_prev[k], UPPER)
                 } else if p < 0.0 {
@@ -863,11 +878,8 @@ impl Core {
                     block = Some((k, side));
                 }
             }
-            self.changes += 1;
-            if self.changes > max_changes {
-                return Err(Fail::MaxIter);
-            }
             if let Some((k, side)) = block {
+                self.count_change(max_changes)?;
                 for i in 0..n {
                     self.x[i] = x_prev[i] + alpha * (self.x[i] - x_prev[i]);
                 }
@@ -886,116 +898,100 @@ impl Core {
                 }
             }
             let Some((k, _)) = worst else {
-                return self.finish();
+                return Ok(());
             };
+            self.count_change(max_changes)?;
             self.st[k] = FREE;
             self.toggle(k)?;
         }
     }
 
-    /// A feasible point for new constraints, from the warm working set: the manifold
-    /// minimizer, with the free variables that leave their bounds fixed there, a few rounds.
-    /// Returns whether the point is feasible (its working set may still be dependent, which
-    /// the KKT solves report as a numerical failure).
-    fn phase_one(&mut self) -> Result<bool, Fail> {
-        for _ in 0..PHASE_ONE_ROUNDS {
-            self.fresh_solve()?;
-            let mut violated = false;
-            for k in 0..self.n {
-                if self.st[k] != FREE {
-                    continue;
-                }
-                let tol = TOL_PRIMAL * self.scale[k];
-                let side = if self.x[k] > self.ub[k] + tol {
-                    UPPER
-                } else if self.x[k] < self.lb[k] - tol {
-                    LOWER
-                } else {
-                    continue;
-                };
-                self.st[k] = side;
-                self.toggle(k)?;
-                self.changes += 1;
-                violated = true;
-            }
-            if !violated {
-                return Ok(true);
-            }
+    fn count_change(&mut self, max_changes: u32) -> Result<(), Fail> {
+        self.changes += 1;
+        if self.changes > max_changes {
+            Err(Fail::MaxIter)
+        } else {
+            Ok(())
         }
-        Ok(false)
     }
+}
 
-    /// One Goldfarb–Idnani major iteration: bring the violated bound `(j, side)` into the
-    /// working set, dropping bounds whose multipliers would change sign on the way.
-    fn add_bound(&mut self, j: usize, side: Status, max_changes: u32) -> Result<(), Fail> {
-        let n = self.n;
-        let sg = side as f64;
-        let beta = self.bound(j, side);
-        let mut rx = vec![0.0; n];
-        let ry = vec![0.0; self.m];
-        let mut pz = vec![0.0; n];
-        let mut dmu = vec![0.0; n];
-        let mut t_acc = 0.0;
-        loop {
-            // Push x_j toward its bound with force t: Px + q + Aᵀy + μ_W + σ t e_j = 0.
-            rx.iter_mut().for_each(|v| *v = 0.0);
-            rx[j] = -sg;
-            let (z, dy) = self.kkt_solve(&rx, &ry, false)?;
-            pz.iter_mut().for_each(|v| *v = 0.0);
-            self.p.mul_add(&z, &mut pz);
-            for k in 0..n {
-                dmu[k] = if self.st[k] == FREE {
-                    0.0
-                } else {
-                    -(pz[k] + self.a.col_dot(k, &dy))
-                };
+/// Anderson acceleration (type II) of the multiplier update `ŷ → y = G(ŷ)`, in a
+/// weighted norm (the equilibrated units, where the multipliers are comparable).
+struct Anderson {
+    w: Vec<f64>,
+    /// Last inputs' residuals `f = G(ŷ) − ŷ` and outputs `G(ŷ)`, weighted.
+    f: Vec<Vec<f64>>,
+    g: Vec<Vec<f64>>,
+}
+
+/// Anderson history length.
+const ANDERSON_DEPTH: usize = 6;
+
+impl Anderson {
+    fn new(w: Vec<f64>) -> Self {
+        Anderson {
+            w,
+            f: Vec::new(),
+            g: Vec::new(),
+        }
+    }
+    fn clear(&mut self) {
+        self.f.clear();
+        self.g.clear();
+    }
+    fn push(&mut self, yhat: &[f64], y: &[f64]) {
+        if self.f.len() > ANDERSON_DEPTH {
+            self.f.remove(0);
+            self.g.remove(0);
+        }
+        self.f
+            .push((0..y.len()).map(|r| (y[r] - yhat[r]) * self.w[r]).collect());
+        self.g
+            .push((0..y.len()).map(|r| y[r] * self.w[r]).collect());
+    }
+    /// `y ← G(ŷ_k) − ΔG γ` with `γ` minimizing `‖f_k − ΔF γ‖`; `y` is left alone (plain
+    /// update) while the history is too short or the least-squares problem degenerate.
+    fn extrapolate(&self, y: &mut [f64]) {
+        let k = self.f.len();
+        if k < 2 {
+            return;
+        }
+        let m = y.len();
+        let fk = &self.f[k - 1];
+        let df: Vec<Vec<f64>> = (0..k - 1)
+            .map(|i| (0..m).map(|r| self.f[i + 1][r] - self.f[i][r]).collect())
+            .collect();
+        let n = k - 1;
+        let mut h = DMatrix::<f64>::zeros(n, n);
+        let mut rhs = nalgebra::DVector::<f64>::zeros(n);
+        for i in 0..n {
+            for j in 0..=i {
+                let v: f64 = (0..m).map(|r| df[i][r] * df[j][r]).sum();
+                h[(i, j)] = v;
+                h[(j, i)] = v;
             }
-            // A bound that the direction does not move is dependent on the working set:
-            // only the dual step (dropping a bound) is possible.
-            let zj = z[j];
-            let t1 = if sg * zj * self.p_diag[j] < -TOL_DEPENDENT {
-                (sg * (self.x[j] - beta)).max(0.0) / (-sg * zj)
-            } else {
-                f64::INFINITY
-            };
-            let mut t2 = f64::INFINITY;
-            let mut drop = usize::MAX;
-            for k in 0..n {
-                let s = self.st[k] as f64;
-                if s != 0.0 && s * dmu[k] < 0.0 {
-                    let t = (s * self.mu[k]).max(0.0) / (-s * dmu[k]);
-                    // Ties go to the lowest index (deterministic; Bland-like).
-                    if t < t2 {
-                        t2 = t;
-                        drop = k;
-                    }
-                }
+            rhs[i] = (0..m).map(|r| df[i][r] * fk[r]).sum();
+        }
+        let tr: f64 = (0..n).map(|i| h[(i, i)]).sum();
+        if tr.is_nan() || tr <= 0.0 {
+            return;
+        }
+        for i in 0..n {
+            h[(i, i)] += 1e-13 * tr;
+        }
+        let Some(gamma) = h.cholesky().map(|c| c.solve(&rhs)) else {
+            return;
+        };
+        if !gamma.iter().all(|v| v.is_finite()) {
+            return;
+        }
+        for r in 0..m {
+            let mut v = self.g[k - 1][r];
+            for i in 0..n {
+                v -= gamma[i] * (self.g[i + 1][r] - self.g[i][r]);
             }
-            if !t1.is_finite() && !t2.is_finite() {
-                return Err(Fail::Infeasible);
-            }
-            let t = t1.min(t2);
-            t_acc += t;
-            for k in 0..n {
-                self.x[k] += t * z[k];
-                self.mu[k] += t * dmu[k];
-            }
-            for r in 0..self.m {
-                self.y[r] += t * dy[r];
-            }
-            self.changes += 1;
-            if self.changes > max_changes {
-                return Err(Fail::MaxIter);
-            }
-            if t1 <= t2 {
-                self.st[j] = side;
-                self.x[j] = beta;
-                self.mu[j] = sg * t_acc;
-                return self.toggle(j);
-            }
-            self.st[drop] = FREE;
-            self.mu[drop] = 0.0;
-            self.toggle(drop)?;
+            y[r] = v / self.w[r];
         }
     }
 }
@@ -1027,7 +1023,7 @@ fn csc_from_sorted(cols: usize, mut t: Vec<(usize, usize, f64)>) -> Csc {
     }
 }
 
-/// The dual active-set backend (see the module documentation).
+/// The active-set backend (see the module documentation).
 ///
 /// Its working set is kept between solves and setups in the original variables' indices;
 /// [`QpBackend::active_set`] and [`QpBackend::set_active_set`] let the caller shift it
@@ -1040,35 +1036,20 @@ pub struct ActiveSetQp {
     warm: Vec<Status>,
     q_full: Vec<f64>,
     ready: bool,
-    /// The core holds a feasible point of the current constraints (a solution since the
-    /// last setup), so the next solve can take the primal path.
-    feasible: bool,
-    /// Whether a solve may fall back to the (slower) dual method and a cold start.
-    dual_allowed: bool,
-    /// The next solve goes straight to the dual method from the current working set.
-    dual_next: bool,
+    /// Multipliers (original rows) for the next setup's first solve.
+    y_guess: Vec<f64>,
 }
 
 impl ActiveSetQp {
     /// A backend with no working set yet (the first solve starts cold).
     pub fn new() -> Self {
-        Self {
-            dual_allowed: true,
-            ..Self::default()
-        }
+        Self::default()
     }
 
-    /// Whether a failing primal path may go on with the dual method and a cold start
-    /// (thorough, but on hard QPs far slower than handing the QP to the reference).
-    pub fn allow_dual(&mut self, yes: bool) {
-        self.dual_allowed = yes;
-    }
-
-    /// Start the next solve from the working set of another solver's solution `(x, y)` of
-    /// the current problem, with the dual method (which tests what it adds for dependence).
-    /// Only the bounds that `x` touches *with* a multiplier of the right sign and clear size
-    /// enter: at the satellites' degenerate vertices the weakly active ones are what makes
-    /// a working set read off an interior-point solution dependent.
+    /// Start the next solve from another solver's solution `(x, y)` of the current problem:
+    /// its point, its multipliers, and as working set the bounds that `x` touches *with* a
+    /// multiplier of the right sign and clear size (an interior-point solution touches no
+    /// bound exactly, and at the satellites' degenerate vertices many touch with none).
     pub fn start_from(&mut self, data: &QpData, x: &[f64], y: &[f64]) {
         let n = x.len();
         let mut g = data.q.clone();
@@ -1093,8 +1074,8 @@ impl ActiveSetQp {
             })
             .collect();
         self.core.st = self.pre.free.iter().map(|&c| st[c]).collect();
-        self.feasible = false;
-        self.dual_next = true;
+        self.core.x = self.pre.free.iter().map(|&c| x[c]).collect();
+        self.core.y = self.pre.kept.iter().map(|&r| y[r]).collect();
         if self.core.refactor().is_err() {
             self.core.st = vec![FREE; self.core.n];
             let _ = self.core.refactor();
@@ -1115,6 +1096,15 @@ impl ActiveSetQp {
     pub fn counters(&self) -> (u32, u64) {
         (self.core.factorizations, self.core.k0_solves)
     }
+
+    /// Forget the point, the multipliers and the working set.
+    fn reset(&mut self) {
+        let c = &mut self.core;
+        c.st = vec![FREE; c.n];
+        c.x = vec![0.0; c.n];
+        c.y = vec![0.0; c.m];
+        let _ = c.refactor();
+    }
 }
 
 impl QpBackend for ActiveSetQp {
@@ -1133,9 +1123,11 @@ impl QpBackend for ActiveSetQp {
         let mut p_csc = red.p_upper.to_csc();
         p_csc.m = nr;
         self.core.load(p_csc, red.a.to_csc(), red.b, red.lb, red.ub);
+        if self.y_guess.len() == data.b_eq.len() {
+            self.core.y = pre.kept.iter().map(|&r| self.y_guess[r]).collect();
+        }
         self.pre = pre;
         self.q_full = data.q.clone();
-        self.feasible = false;
         self.ready = self.core.refactor().is_ok();
         if !self.ready {
             // A warm set that does not factor is dropped; a cold one must.
@@ -1166,74 +1158,32 @@ impl QpBackend for ActiveSetQp {
         self.core.q = qr;
         self.core.changes = 0;
         let max_changes = (2 * self.core.n + 50) as u32;
-        let mut result;
-        if std::mem::take(&mut self.dual_next) {
-            // The dual method tests every bound it adds for dependence, so it may start
-            // from a working set read off another solver's solution.
-            result = self.core.solve(max_changes);
-        } else if self.feasible {
-            let saved = (self.core.x.clone(), self.core.st.clone());
-            result = self.core.solve_primal(max_changes);
-            if result.is_err() && self.dual_allowed {
-                // Back to the last solution's working set for the dual method.
-                self.core.x = saved.0;
-                self.core.st = saved.1;
-                self.core.changes = 0;
-                result = self
-                    .core
-                    .refactor()
-                    .and_then(|()| self.core.solve(max_changes));
-            }
-        } else {
-            // New constraints: a feasible start from the warm working set, then the primal
-            // method; the dual method when that does not work out.
-            let saved = self.core.st.clone();
-            result = match self.core.phase_one() {
-                Ok(true) => self.core.solve_primal(max_changes),
-                Ok(false) => Err(Fail::MaxIter),
-                Err(e) => Err(e),
-            };
-            if result.is_err() && self.dual_allowed {
-                self.core.st = saved;
-                self.core.changes = 0;
-                result = self
-                    .core
-                    .refactor()
-                    .and_then(|()| self.core.solve(max_changes));
-            }
-        }
-        if matches!(result, Err(Fail::Numerical(_))) && self.dual_allowed {
-            // A working set inherited across linearizations can be (nearly) dependent for
-            // the new matrices: start once more from the empty set.
-            self.core.st = vec![FREE; self.core.n];
+        let mut result = self.core.solve(max_changes);
+        if matches!(result, Err(Fail::Numerical(_))) {
+            // A start whose border went bad: once more from nothing.
+            self.reset();
             self.core.changes = 0;
-            result = self
-                .core
-                .refactor()
-                .and_then(|()| self.core.solve(max_changes));
+            result = self.core.solve(max_changes);
         }
         let status = match &result {
             Ok(()) => QpStatus::Solved,
-            Err(Fail::Infeasible) => QpStatus::Infeasible,
             Err(Fail::MaxIter) => QpStatus::MaxIterations,
             Err(Fail::Numerical(why)) => {
                 tracing::debug!(reason = why, "active-set QP failed numerically");
                 QpStatus::NumericalError
             }
         };
-        self.feasible = result.is_ok();
-        if result.is_err() {
-            // Do not carry a broken working set into the next solve.
-            self.core.st = vec![FREE; self.core.n];
-            let _ = self.core.refactor();
-        }
         let (x, y_eq) = self.pre.recover(&self.core.x, &self.core.y, &self.q_full);
+        if result.is_err() {
+            // Do not carry a broken start into the next solve.
+            self.reset();
+        }
         self.store_warm(self.q_full.len());
         QpSolution {
             status,
             x,
             y_eq,
-            iterations: self.core.changes,
+            iterations: self.core.changes + self.core.outer,
             reference_fallback: false,
         }
     }
@@ -1242,12 +1192,17 @@ impl QpBackend for ActiveSetQp {
         (!self.warm.is_empty()).then(|| self.warm.clone())
     }
 
-    /// Also forgets how the last solves went, so that a step started from the same
-    /// working set takes the same path whatever came before (rolled-back steps).
+    /// Also forgets the multipliers, so that a step started from the same working set
+    /// takes the same path whatever came before (rolled-back steps).
     fn set_active_set(&mut self, s: Vec<i8>) {
         self.warm = s;
-        self.dual_next = false;
-        self.dual_allowed = true;
+        self.core.y.iter_mut().for_each(|v| *v = 0.0);
+        self.core.pen = PENALTY;
+    }
+
+    fn set_multipliers(&mut self, y: &[f64]) {
+        self.y_guess.clear();
+        self.y_guess.extend_from_slice(y);
     }
 }
 
@@ -1296,9 +1251,6 @@ impl QpBackend for ActiveSetWithFallback {
         validate(data)?;
         self.data.clone_from(data);
         self.reference_ready = false;
-        // After an outer iteration that needed Clarabel, the dual method (which is what
-        // failed) is skipped: the fast path gets one try from Clarabel's working set.
-        self.fast.allow_dual(!self.fell_back);
         self.fell_back = false;
         self.mode = Mode::Fast;
         self.fast_ready = match self.fast.setup(data) {
@@ -1332,7 +1284,6 @@ impl QpBackend for ActiveSetWithFallback {
             Mode::Reference
         };
         self.fell_back = true;
-        self.fast.allow_dual(false);
         if self.reference_ready {
             self.reference.update_q(&self.data.q);
         } else if let Err(e) = self.reference.setup(&self.data) {
@@ -1363,6 +1314,10 @@ impl QpBackend for ActiveSetWithFallback {
         self.fell_back = false;
         self.mode = Mode::Fast;
         self.fast.set_active_set(status)
+    }
+
+    fn set_multipliers(&mut self, y: &[f64]) {
+        self.fast.set_multipliers(y)
     }
 }
 

@@ -82,6 +82,9 @@ pub trait QpBackend: Send {
     }
     /// Start the next solve from this working set (same variable order as the data).
     fn set_active_set(&mut self, _status: Vec<i8>) {}
+    /// Equality multipliers to start the next setup's first solve from, for backends
+    /// that warm-start from them (same row order as the data).
+    fn set_multipliers(&mut self, _y: &[f64]) {}
 }
 
 /// Setting a backend up failed (malformed data); distinct from a solve that does not converge.
@@ -137,7 +140,7 @@ pub(crate) struct Presolved {
     /// `P x_fixed` (full length): the fixed variables' contribution to the free gradient.
     p_x_fixed: Vec<f64>,
     /// Equality rows kept, in order (original indices).
-    kept: Vec<usize>,
+    pub kept: Vec<usize>,
     /// Rows that fixed a variable: (row, column, coefficient), in elimination order.
     eliminated: Vec<(usize, usize, f64)>,
     /// Rows as sparse lists (duplicates summed).
@@ -541,6 +544,9 @@ impl QpBackend for Recording {
     }
     fn set_active_set(&mut self, status: Vec<i8>) {
         self.inner.set_active_set(status)
+    }
+    fn set_multipliers(&mut self, y: &[f64]) {
+        self.inner.set_multipliers(y)
     }
 }
 

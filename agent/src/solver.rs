@@ -403,6 +403,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             report.dropped_curvature += info.dropped_curvature as u32;
             let grad = data.q.clone();
             let qp = &mut self.qp;
+            qp.set_multipliers(&self.lambda);
             let ready = match timed(&mut report.qp_time, || qp.setup(&data)) {
                 Ok(()) => true,
                 Err(e) => {

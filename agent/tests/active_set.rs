@@ -19,6 +19,7 @@ struct Stats {
     worst_bound: f64,
     worst_stat: f64,
     worst_obj: f64,
+    max_obj_excess: f64,
     changes: u64,
     t_fast: f64,
     counters: (u32, u64),
@@ -87,6 +88,7 @@ impl QpBackend for Shadow {
             }
             let d = ef.objective - corr;
             s.worst_obj = s.worst_obj.max(d.abs());
+            s.max_obj_excess = s.max_obj_excess.max(d);
         }
         r
     }
@@ -184,7 +186,7 @@ fn replay_timing() {
     for (a, log) in logs.iter().enumerate() {
         let log = log.lock().unwrap();
         let mut fast = ActiveSetQp::new();
-        let (mut ts, mut tq, mut nq, mut ch) = (0.0, 0.0, 0usize, 0u64);
+        let (mut ts, mut tq, mut nq, mut ch, mut nf) = (0.0, 0.0, 0usize, 0u64, 0usize);
         for rec in log.iter() {
             let t = Instant::now();
             fast.setup(&rec.data).unwrap();
@@ -196,15 +198,17 @@ fn replay_timing() {
                 tq += t.elapsed().as_secs_f64();
                 nq += 1;
                 ch += sol.iterations as u64;
+                nf += usize::from(!sol.status.usable());
             }
         }
         println!(
-            "agent {}: {} setups {:.3} ms each, {} solves {:.1} us each, {:.2} changes/solve, counters {:?}",
+            "agent {}: {} setups {:.3} ms each, {} solves {:.1} us each, {} failed, {:.2} changes/solve, counters {:?}",
             a + 1,
             log.len(),
             ts / log.len() as f64 * 1e3,
             nq,
             tq / nq as f64 * 1e6,
+            nf,
             ch as f64 / nq as f64,
             fast.counters()
         );
