@@ -145,8 +145,8 @@ pub struct MpcSpec {
     pub admm_iterations: u32,
     /// ADMM penalty `ρ` (in the solver's internal units).
     pub admm_penalty: f64,
-    /// QP backend of the local problems: `"clarabel"` (default; interior point, the
-    /// reference) or `"active-set"` (warm-started, falls back to Clarabel when it fails).
+    /// QP backend of the local problems: `"active-set"` (default; warm-started, falls back
+    /// to Clarabel when it fails) or `"clarabel"` (interior point, the reference).
     #[serde(default)]
     pub qp_backend: QpBackendKind,
 }
@@ -156,9 +156,9 @@ pub struct MpcSpec {
 #[serde(rename_all = "kebab-case")]
 pub enum QpBackendKind {
     /// Warm-started active-set method, Clarabel as its fallback.
+    #[default]
     ActiveSet,
     /// Clarabel's interior-point method for every QP.
-    #[default]
     Clarabel,
 }
 
