@@ -56,7 +56,7 @@ pub const MAX_BORDER: usize = 40;
 /// [`MIN_PENALTY`] (where the factors of `K₀` still keep most of their digits).
 const PENALTY: f64 = 1e-8;
 const PENALTY_STEP: f64 = 100.0;
-const MIN_PENALTY: f64 = 1e-12;
+const MIN_PENALTY: f64 = 1e-14;
 const MIN_PROGRESS: f64 = 0.1;
 /// A bound is violated beyond this fraction of its scale (half-width, at most 1).
 const TOL_PRIMAL: f64 = 1e-9;
@@ -806,11 +806,28 @@ impl Core {
         self.clip();
         self.outer = 0;
         let mut last = f64::INFINITY;
+        // Once raised for a working set, the penalty is not lowered again in this solve.
+        let mut raised = false;
         let mut aa = Anderson::new((0..self.m).map(|r| 1.0 / self.equil[self.n + r]).collect());
         loop {
             let yhat = self.y.clone();
             let changes = self.changes;
-            self.inner(&yhat, max_changes)?;
+            match self.inner(&yhat, max_changes) {
+                // Too small a penalty for this working set: the factors of K₀ lost the
+                // digits that refinement needs. A larger one still converges, slower.
+                Err(Fail::Numerical(_)) if self.pen < PENALTY && self.outer < MAX_OUTER => {
+                    self.outer += 1;
+                    self.set_penalty((self.pen * PENALTY_STEP).min(PENALTY));
+                    self.refactor()?;
+                    self.y = yhat;
+                    self.clip();
+                    aa.clear();
+                    last = f64::INFINITY;
+                    raised = true;
+                    continue;
+                }
+                r => r?,
+            }
             self.clip();
             self.outer += 1;
             let eq = self.eq_residual();
@@ -826,7 +843,7 @@ impl Core {
                 Err(_) => f64::INFINITY,
             };
             last = eq;
-            if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY {
+            if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY && !raised {
                 self.set_penalty((self.pen / PENALTY_STEP).max(MIN_PENALTY));
                 self.refactor()?;
                 aa.clear();
@@ -1164,6 +1181,15 @@ impl QpBackend for ActiveSetQp {
             self.reset();
             self.core.changes = 0;
             result = self.core.solve(max_changes);
+        }
+        if result.is_err() {
+            tracing::debug!(
+                changes = self.core.changes,
+                outer = self.core.outer,
+                penalty = self.core.pen,
+                residual = self.core.eq_residual(),
+                "active-set solve gave up"
+            );
         }
         let status = match &result {
             Ok(()) => QpStatus::Solved,
