@@ -364,12 +364,6 @@ impl Core {
             .collect();
     }
 
-    fn eq_residual(&self) -> f64 {
-        let mut ax = vec![0.0; self.m];
-        self.a.mul_add(&self.x, &mut ax);
-        (0..self.m).fold(0.0f64, |a, r| a.max((ax[r] - self.b[r]).abs()))
-    }
-
     /// `r ← K₀⁻¹ r` through the equilibrated factors.
     fn k0_solve(&mut self, r: &mut [f64]) {
         for (v, d) in r.iter_mut().zip(&self.equil) {
@@ -770,9 +764,10 @@ impl Core {
         }
     }
 
-    /// Check the KKT conditions of the final point (the multipliers' signs were checked by
-    /// the inner solve); returns the equality residual relative to the size of its terms.
-    fn certify(&self) -> Result<f64, Fail> {
+    /// Check the KKT conditions of the current point (the multipliers' signs were checked
+    /// by the inner solve): whether they hold, and the equality residual, absolute and
+    /// relative to the size of its terms.
+    fn certify(&self) -> (bool, f64, f64) {
         let (n, m) = (self.n, self.m);
         let mut g = self.q.clone();
         self.p.mul_add(&self.x, &mut g);
@@ -793,11 +788,8 @@ impl Core {
             eq = eq.max((ax[r] - self.b[r]).abs());
             bscale = bscale.max(self.b[r].abs()).max(ax[r].abs());
         }
-        if stat <= TOL_KKT * scale && eq <= TOL_KKT * bscale {
-            Ok(eq / bscale)
-        } else {
-            Err(Fail::Numerical("KKT conditions not met"))
-        }
+        let ok = stat <= TOL_KKT * scale && eq <= TOL_KKT * bscale;
+        (ok, eq, eq / bscale)
     }
 
     /// The proximal method of multipliers from the current point, working set and
@@ -830,18 +822,17 @@ impl Core {
             }
             self.clip();
             self.outer += 1;
-            let eq = self.eq_residual();
             // Certified is not yet done: the residual is priced by the multipliers in the
             // objective, so it is driven to round-off unless that stops paying.
+            let (ok, eq, rel) = self.certify();
             let slow = eq > MIN_PROGRESS * last;
-            let rel = match self.certify() {
-                Ok(rel) if rel <= TOL_EQ || self.outer >= MAX_OUTER => return Ok(()),
+            match ok {
+                true if rel <= TOL_EQ || self.outer >= MAX_OUTER => return Ok(()),
                 // Round-off: the next update would not pay.
-                Ok(rel) if slow && rel <= TOL_EQ_FLOOR => return Ok(()),
-                Err(_) if self.outer >= MAX_OUTER => return Err(Fail::MaxIter),
-                Ok(rel) => rel,
-                Err(_) => f64::INFINITY,
-            };
+                true if slow && rel <= TOL_EQ_FLOOR => return Ok(()),
+                false if self.outer >= MAX_OUTER => return Err(Fail::MaxIter),
+                _ => {}
+            }
             last = eq;
             if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY && !raised {
                 self.set_penalty((self.pen / PENALTY_STEP).max(MIN_PENALTY));
@@ -1187,7 +1178,7 @@ impl QpBackend for ActiveSetQp {
                 changes = self.core.changes,
                 outer = self.core.outer,
                 penalty = self.core.pen,
-                residual = self.core.eq_residual(),
+                residual = self.core.certify().1,
                 "active-set solve gave up"
             );
         }

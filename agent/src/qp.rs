@@ -299,6 +299,9 @@ impl Presolved {
         for (row, &r) in self.kept.iter().enumerate() {
             y[r] = y_kept[row];
         }
+        if self.eliminated.is_empty() {
+            return (x, y);
+        }
         // Stationarity residual g = Px + q + Aᵀy of the kept rows; an eliminated row's
         // multiplier makes its variable's entry vanish. Later eliminations never touch
         // earlier-fixed columns' rows, so reverse order resolves each in one pass.

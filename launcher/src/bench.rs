@@ -1,8 +1,10 @@
-//! `launcher bench`: the same scenario in-process and as processes, back to back on this
-//! machine, so the two per-step wall times can be compared as a ratio.
+//! `launcher bench`: the same scenario in-process and as processes, and with each QP
+//! backend, back to back on this machine, so that per-step times can be compared as ratios
+//! measured in one run.
 
 use crate::summary::Summary;
 use crate::{run_in_process, run_processes, RunOptions};
+use dyncoop_protocol::scenario::QpBackendKind;
 use dyncoop_protocol::Scenario;
 use std::fmt::Write;
 use std::sync::atomic::AtomicBool;
@@ -17,47 +19,116 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-fn figures(s: &Summary) -> (f64, f64) {
-    (
-        median(s.per_step.iter().map(|r| r.wall_time_s).collect()),
-        s.per_step.iter().map(|r| r.wait_share).sum::<f64>() / s.per_step.len().max(1) as f64,
-    )
+/// Medians over the steps of one run.
+struct Figures {
+    step: f64,
+    qp: f64,
+    linearize: f64,
+    wait: f64,
+    /// Per QP solve (an agent's QP time over its solves).
+    per_qp: f64,
+    iterations_per_qp: f64,
+    fallbacks: u64,
 }
 
-/// Run both modes for `steps` steps; returns a report.
-pub fn compare_modes(s: &Scenario, steps: u32) -> anyhow::Result<String> {
+fn figures(s: &Summary) -> Figures {
+    let m =
+        |f: &dyn Fn(&crate::summary::StepRecord) -> f64| median(s.per_step.iter().map(f).collect());
+    Figures {
+        step: m(&|r| r.wall_time_s),
+        qp: m(&|r| r.qp_time_s),
+        linearize: m(&|r| r.linearize_time_s),
+        wait: m(&|r| r.wait_time_s),
+        per_qp: m(&|r| r.qp_time_s * r.agents.len() as f64 / r.qp_solves.max(1) as f64),
+        iterations_per_qp: m(&|r| r.qp_iterations as f64 / r.qp_solves.max(1) as f64),
+        fallbacks: s.qp_backend_fallbacks,
+    }
+}
+
+fn backend_name(b: QpBackendKind) -> &'static str {
+    match b {
+        QpBackendKind::ActiveSet => "active-set",
+        QpBackendKind::Clarabel => "clarabel",
+    }
+}
+
+/// Run `steps` steps in both modes with each of `backends`; returns a report with the
+/// per-step breakdown, the ratios, and whether each backend's two modes gave bit-identical
+/// trajectories.
+pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::Result<String> {
     let base =
         std::env::temp_dir().join(format!("dyncoop-bench-{}-{}", s.name, std::process::id()));
     let _ = std::fs::remove_dir_all(&base);
-    let opts = |sub: &str| RunOptions {
-        steps: Some(steps),
-        out: Some(base.join(sub)),
-        progress: false,
-    };
-    let (ip, _) = run_in_process(s, &opts("in-process"))?;
-    let (mp, _) = run_processes(s, &opts("processes"), Arc::new(AtomicBool::new(false)))?;
-    let same = std::fs::read(base.join("in-process/trajectories.csv"))?
-        == std::fs::read(base.join("processes/trajectories.csv"))?;
-    let (ti, wi) = figures(&ip);
-    let (tp, wp) = figures(&mp);
     let mut out = String::new();
     writeln!(
         out,
-        "scenario {} , {steps} steps, median wall time per step:",
+        "scenario {}, {steps} steps; medians over steps; qp/linearize/wait are per agent",
         s.name
     )?;
     writeln!(
         out,
-        "  in-process   {ti:.3} s   (agents waiting for neighbours: {:.0} % of their step)",
-        100.0 * wi
+        "  {:<11} {:<11} {:>8} {:>8} {:>10} {:>8} {:>9} {:>8} {:>9}",
+        "backend", "mode", "step s", "qp s", "linearize", "wait s", "per QP", "it/QP", "fallbacks"
     )?;
-    writeln!(
-        out,
-        "  processes    {tp:.3} s   (agents waiting for neighbours: {:.0} % of their step)",
-        100.0 * wp
-    )?;
-    writeln!(out, "  ratio processes / in-process: {:.2}", tp / ti)?;
-    writeln!(out, "  trajectories bit-identical: {same}")?;
+    let mut steps_by: Vec<(QpBackendKind, f64, f64)> = Vec::new();
+    let mut identical = Vec::new();
+    for &b in backends {
+        let mut sb = s.clone();
+        sb.mpc.qp_backend = b;
+        let dir = base.join(backend_name(b));
+        let opts = |sub: &str| RunOptions {
+            steps: Some(steps),
+            out: Some(dir.join(sub)),
+            progress: false,
+        };
+        let (ip, _) = run_in_process(&sb, &opts("in-process"))?;
+        let (mp, _) = run_processes(&sb, &opts("processes"), Arc::new(AtomicBool::new(false)))?;
+        let same = std::fs::read(dir.join("in-process/trajectories.csv"))?
+            == std::fs::read(dir.join("processes/trajectories.csv"))?;
+        identical.push((b, same));
+        let (fi, fp) = (figures(&ip), figures(&mp));
+        for (mode, f) in [("in-process", &fi), ("processes", &fp)] {
+            writeln!(
+                out,
+                "  {:<11} {:<11} {:>8.3} {:>8.3} {:>10.3} {:>8.3} {:>6.0} us {:>8.1} {:>9}",
+                backend_name(b),
+                mode,
+                f.step,
+                f.qp,
+                f.linearize,
+                f.wait,
+                f.per_qp * 1e6,
+                f.iterations_per_qp,
+                f.fallbacks
+            )?;
+        }
+        steps_by.push((b, fi.step, fp.step));
+    }
+    for &(b, ti, tp) in &steps_by {
+        writeln!(
+            out,
+            "  {}: processes / in-process {:.2}",
+            backend_name(b),
+            tp / ti
+        )?;
+    }
+    if let [(b0, i0, p0), (b1, i1, p1)] = steps_by[..] {
+        writeln!(
+            out,
+            "  {} / {} per step: in-process {:.3}, processes {:.3}",
+            backend_name(b0),
+            backend_name(b1),
+            i0 / i1,
+            p0 / p1
+        )?;
+    }
+    for (b, same) in identical {
+        writeln!(
+            out,
+            "  {}: trajectories bit-identical in both modes: {same}",
+            backend_name(b)
+        )?;
+    }
     let _ = std::fs::remove_dir_all(&base);
     Ok(out)
 }

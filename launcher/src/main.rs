@@ -48,14 +48,15 @@ enum Command {
         /// The run folder.
         run: PathBuf,
     },
-    /// Run a scenario in-process and as processes and compare their step times.
+    /// Run a scenario in-process and as processes, with both QP backends (or one), and
+    /// compare their step times and breakdowns.
     Bench {
         /// Scenario file (TOML).
         scenario: PathBuf,
         /// Steps per mode.
         #[arg(long, default_value_t = 5)]
         steps: u32,
-        /// QP backend, overriding the scenario's `mpc.qp_backend`.
+        /// Only this QP backend (default: both, side by side).
         #[arg(long, value_parser = ["clarabel", "active-set"])]
         qp_backend: Option<String>,
     },
@@ -133,8 +134,16 @@ fn run() -> anyhow::Result<()> {
             steps,
             qp_backend,
         } => {
+            use dyncoop_protocol::scenario::QpBackendKind;
             let s = load_with_backend(&scenario, qp_backend.as_deref())?;
-            print!("{}", dyncoop_launcher::bench::compare_modes(&s, steps)?);
+            let backends = match qp_backend {
+                Some(_) => vec![s.mpc.qp_backend],
+                None => vec![QpBackendKind::ActiveSet, QpBackendKind::Clarabel],
+            };
+            print!(
+                "{}",
+                dyncoop_launcher::bench::compare(&s, steps, &backends)?
+            );
         }
         Command::Plot { run, relative_to } => {
             for p in dyncoop_launcher::plot::plot_run(&run, relative_to)? {
