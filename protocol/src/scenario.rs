@@ -314,9 +314,7 @@ impl Scenario {
                 ),
             ));
         }
-        if self.steps == 0 {
-            return Err(bad("steps", "must be at least 1".into()));
-        }
+        count(self.steps.into(), 1, MAX_STEPS, "steps", &bad)?;
         positive(self.sampling_time, "sampling_time", &bad)?;
         match &self.model {
             ModelSpec::Satellite {
@@ -324,27 +322,33 @@ impl Scenario {
             } => {
                 positive(*mu, "model.mu", &bad)?;
                 positive(*mass, "model.mass", &bad)?;
-                if *substeps == 0 {
-                    return Err(bad("model.substeps", "must be at least 1".into()));
-                }
+                count((*substeps).into(), 1, MAX_SUBSTEPS, "model.substeps", &bad)?;
             }
         }
-        if self.plant.substeps == 0 {
-            return Err(bad("plant.substeps", "must be at least 1".into()));
-        }
+        count(
+            self.plant.substeps.into(),
+            1,
+            MAX_SUBSTEPS,
+            "plant.substeps",
+            &bad,
+        )?;
         let m = &self.mpc;
-        if m.horizon == 0 {
-            return Err(bad("mpc.horizon", "must be at least 1".into()));
-        }
-        if m.period == 0 {
-            return Err(bad("mpc.period", "must be at least 1".into()));
-        }
-        if m.sqp_iterations == 0 {
-            return Err(bad("mpc.sqp_iterations", "must be at least 1".into()));
-        }
-        if m.admm_iterations == 0 {
-            return Err(bad("mpc.admm_iterations", "must be at least 1".into()));
-        }
+        count(m.horizon.into(), 1, MAX_HORIZON, "mpc.horizon", &bad)?;
+        count(m.period.into(), 1, MAX_HORIZON, "mpc.period", &bad)?;
+        count(
+            m.sqp_iterations.into(),
+            1,
+            MAX_ITERATIONS,
+            "mpc.sqp_iterations",
+            &bad,
+        )?;
+        count(
+            m.admm_iterations.into(),
+            1,
+            MAX_ITERATIONS,
+            "mpc.admm_iterations",
+            &bad,
+        )?;
         positive(m.admm_penalty, "mpc.admm_penalty", &bad)?;
         dim(&self.cost.state_weights, nx, "cost.state_weights", &bad)?;
         dim(&self.cost.input_weights, nu, "cost.input_weights", &bad)?;
@@ -500,8 +504,8 @@ impl Scenario {
         if removed.len() == ids.len() {
             return Err(bad("events", "the events remove every agent".into()));
         }
-        positive(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
-        positive(self.runtime.step_timeout_s, "runtime.step_timeout_s", &bad)?;
+        seconds(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
+        seconds(self.runtime.step_timeout_s, "runtime.step_timeout_s", &bad)?;
         Ok(())
     }
 
@@ -544,6 +548,45 @@ impl Scenario {
         }
         out
     }
+}
+
+/// Limits on sizes that pass as numbers but cannot run: a horizon of 1e9 aborts on
+/// allocation, 4e9 substeps never finish a step.
+pub const MAX_STEPS: u64 = 10_000_000;
+/// Largest `model.substeps` and `plant.substeps`.
+pub const MAX_SUBSTEPS: u64 = 10_000;
+/// Largest `mpc.horizon` and `mpc.period`.
+pub const MAX_HORIZON: u64 = 10_000;
+/// Largest `mpc.sqp_iterations` and `mpc.admm_iterations`.
+pub const MAX_ITERATIONS: u64 = 100_000;
+/// Longest timeout, s (about 11.6 days; far longer ones overflow a `Duration`).
+pub const MAX_SECONDS: f64 = 1e6;
+
+fn count<E>(
+    v: u64,
+    lo: u64,
+    hi: u64,
+    field: &str,
+    bad: &impl Fn(&str, String) -> E,
+) -> Result<(), E> {
+    if v < lo {
+        Err(bad(field, format!("must be at least {lo}, got {v}")))
+    } else if v > hi {
+        Err(bad(field, format!("must be at most {hi}, got {v}")))
+    } else {
+        Ok(())
+    }
+}
+
+fn seconds<E>(v: f64, field: &str, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+    positive(v, field, bad)?;
+    if v > MAX_SECONDS {
+        return Err(bad(
+            field,
+            format!("must be at most {MAX_SECONDS:e} s, got {v:e}"),
+        ));
+    }
+    Ok(())
 }
 
 fn positive<E>(v: f64, field: &str, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
