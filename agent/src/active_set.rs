@@ -18,11 +18,14 @@
 //!
 //! has bounds only and a positive definite Hessian, so *every* working set is admissible
 //! and the primal active-set method on it cannot meet dependence. Its solution gives
-//! `y = ŷ + M⁻¹(Ax − b)`; the outer loop sets `ŷ ← y` until `Ax = b` holds to the
-//! certification tolerance. With a fixed working set the outer loop is iterative
-//! refinement of the regularized KKT system toward the exact one, so on a well-posed set it
-//! converges in a few back-substitutions; on a degenerate one it moves the multipliers
-//! until a bound is released or added.
+//! `y = ŷ + M⁻¹(Ax − b)`; the outer loop sets `ŷ ← y` (Anderson-extrapolated while the
+//! working set stays the same) and goes on past certification until `Ax − b` is at
+//! round-off, because the objective prices it with multipliers of up to ~1e6. With a fixed
+//! working set the outer loop is iterative refinement of the regularized KKT system toward
+//! the exact one, so on a well-posed set it converges in a few back-substitutions; on a
+//! degenerate one it moves the multipliers until a bound is released or added. The penalty
+//! adapts: it is divided by 100 when an update gains less than 10×, and multiplied back
+//! when a working set's factors cannot be refined at it.
 //!
 //! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
 //! mostly stays the same (91–100 % of consecutive QPs): starting from the previous solution,
@@ -53,7 +56,8 @@ pub const MAX_BORDER: usize = 40;
 /// multipliers' error shrinks by about `μ/(μ + σ)` per outer iteration for a curvature `σ`
 /// of the dual, and at degenerate vertices `σ` can be tiny: a solve whose residual does not
 /// fall by [`MIN_PROGRESS`] per outer iteration divides `μ` by [`PENALTY_STEP`], down to
-/// [`MIN_PENALTY`] (where the factors of `K₀` still keep most of their digits).
+/// [`MIN_PENALTY`]. A working set whose factors cannot be refined at a small `μ` (a
+/// (nearly) dependent one) multiplies it by the same step again, up to [`PENALTY`].
 const PENALTY: f64 = 1e-8;
 const PENALTY_STEP: f64 = 100.0;
 const MIN_PENALTY: f64 = 1e-14;
@@ -77,7 +81,7 @@ pub const TOL_KKT: f64 = 1e-10;
 const TOL_EQ: f64 = 1e-16;
 /// Below this relative residual a slow outer iteration means round-off, not a small `μ`.
 const TOL_EQ_FLOOR: f64 = 1e-13;
-/// Multiplier updates before a solve is given up.
+/// Multiplier updates at most; a solve still certified there is returned.
 const MAX_OUTER: u32 = 60;
 
 /// Variable status: at its lower bound, free, or at its upper bound.
@@ -147,8 +151,6 @@ struct Core {
     lb: Vec<f64>,
     ub: Vec<f64>,
     q: Vec<f64>,
-    /// Diagonal of `P`.
-    p_diag: Vec<f64>,
     /// Bound scale per variable (half-width capped at 1).
     scale: Vec<f64>,
 
@@ -182,11 +184,15 @@ struct Core {
 
     x: Vec<f64>,
     y: Vec<f64>,
-    /// Signed bound multipliers: `Px + q + Aᵀy + μ = 0`; `μ ≥ 0` at upper, `≤ 0` at lower.
+    /// Signed bound multipliers `z` (not the penalty): `Px + q + Aᵀy + z = 0`; `z ≥ 0` at
+    /// upper, `≤ 0` at lower.
     mu: Vec<f64>,
     /// Active-set changes and multiplier updates of the last solve.
     changes: u32,
     outer: u32,
+    /// The last point of this solve that passed [`Core::certify`]: point, multipliers,
+    /// working set.
+    certified: Option<(Vec<f64>, Vec<f64>, Vec<Status>)>,
     factorizations: u32,
     k0_solves: u64,
     work: Vec<f64>,
@@ -239,15 +245,7 @@ impl Core {
         }
         let p = csc_from_sorted(n, t);
         let a = Csc::from_clarabel(a);
-        let mut p_diag = vec![0.0; n];
-        for j in 0..n {
-            for (i, v) in p.col(j) {
-                if i == j {
-                    p_diag[j] += v;
-                }
-            }
-        }
-        // KKT upper triangle: P's upper part, Aᵀ in the (x, y) block, −δ on the y diagonal.
+        // KKT upper triangle: P's upper part, Aᵀ in the (x, y) block, −μ on the y diagonal.
         let mut e: Vec<(usize, usize, KktSrc)> =
             Vec::with_capacity(p.nzval.len() + a.nzval.len() + m);
         for j in 0..n {
@@ -298,7 +296,6 @@ impl Core {
         self.b = b;
         self.lb = lb;
         self.ub = ub;
-        self.p_diag = p_diag;
         // A new linearization's step starts at zero; its multipliers are the last ones.
         self.x = vec![0.0; n];
         if self.y.len() != m {
@@ -593,40 +590,28 @@ impl Core {
     /// Solve the regularized KKT system of the working set,
     /// `P_FF dx_F + A_Fᵀ y = rx_F`, `A_F dx_F − M y = ry`, by the bordered solve and
     /// iterative refinement (which recovers the digits the border's Schur complement and
-    /// the factors lose). `exact = false` stops after one refinement step.
-    fn kkt_solve(
-        &mut self,
-        rx: &[f64],
-        ry: &[f64],
-        exact: bool,
-    ) -> Result<(Vec<f64>, Vec<f64>), Fail> {
-        match self.kkt_solve_refined(rx, ry, exact) {
+    /// the factors lose).
+    fn kkt_solve(&mut self, rx: &[f64], ry: &[f64]) -> Result<(Vec<f64>, Vec<f64>), Fail> {
+        match self.kkt_solve_refined(rx, ry) {
             // A border that has made the Schur complement ill-conditioned loses digits that
             // refinement cannot win back; the factorization of the current set has none.
             Err(Fail::Numerical(_)) if !self.items.is_empty() => {
                 self.refactor()?;
-                self.kkt_solve_refined(rx, ry, exact)
+                self.kkt_solve_refined(rx, ry)
             }
             r => r,
         }
     }
 
-    fn kkt_solve_refined(
-        &mut self,
-        rx: &[f64],
-        ry: &[f64],
-        exact: bool,
-    ) -> Result<(Vec<f64>, Vec<f64>), Fail> {
+    fn kkt_solve_refined(&mut self, rx: &[f64], ry: &[f64]) -> Result<(Vec<f64>, Vec<f64>), Fail> {
         let (n, m) = (self.n, self.m);
         let mut dx = vec![0.0; n];
         let mut y = vec![0.0; m];
         self.kkt_solve_once(rx, ry, &mut dx, &mut y)?;
         let mut ddx = vec![0.0; n];
         let mut dy = vec![0.0; m];
-        let max_steps = if exact { MAX_REFINE } else { 1 };
-        let mut last = f64::INFINITY;
-        let mut err_rel = f64::INFINITY;
-        for _ in 0..=max_steps {
+        let mut best: Option<(f64, Vec<f64>, Vec<f64>)> = None;
+        for step in 0..=MAX_REFINE {
             let (res_x, res_y, scale) = self.residual(rx, ry, &dx, &y);
             let err = res_x
                 .iter()
@@ -635,13 +620,17 @@ impl Core {
             if !err.is_finite() {
                 return Err(Fail::Numerical("non-finite KKT solution"));
             }
-            err_rel = err / scale;
-            // Stop at the target, or when refinement no longer halves the residual: that
-            // is the round-off floor of this system.
-            if err_rel <= TOL_REFINE || err > 0.9 * last || !exact && last.is_finite() {
+            let err_rel = err / scale;
+            let last = best.as_ref().map_or(f64::INFINITY, |b| b.0);
+            // Stop at the target, or when refinement gains less than 10 % a step: that is
+            // the round-off floor of this system. The best iterate is the answer.
+            let stalled = err_rel > 0.9 * last;
+            if !stalled {
+                best = Some((err_rel, dx.clone(), y.clone()));
+            }
+            if err_rel <= TOL_REFINE || stalled || step == MAX_REFINE {
                 break;
             }
-            last = err;
             self.kkt_solve_once(&res_x, &res_y, &mut ddx, &mut dy)?;
             for k in 0..n {
                 dx[k] += ddx[k];
@@ -650,7 +639,8 @@ impl Core {
                 y[r] += dy[r];
             }
         }
-        if !exact || err_rel <= TOL_ACCEPT {
+        let (err_rel, dx, y) = best.expect("the first iterate is kept");
+        if err_rel <= TOL_ACCEPT {
             Ok((dx, y))
         } else {
             tracing::debug!(
@@ -727,7 +717,7 @@ impl Core {
                 }
             }
         }
-        let (dx, y) = self.kkt_solve(&rx, &ry, true)?;
+        let (dx, y) = self.kkt_solve(&rx, &ry)?;
         for k in 0..n {
             self.x[k] = x_fix[k] + dx[k];
         }
@@ -795,10 +785,28 @@ impl Core {
     /// The proximal method of multipliers from the current point, working set and
     /// multipliers (any of them may be stale: the point is clipped into the bounds first).
     fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
+        self.certified = None;
+        match self.solve_loop(max_changes) {
+            // Polishing a certified point toward round-off failed: the certified point
+            // is the answer.
+            Err(e) => match self.certified.take() {
+                Some((x, y, st)) => {
+                    self.x = x;
+                    self.y = y;
+                    self.st = st;
+                    self.refactor().map_err(|_| e)
+                }
+                None => Err(e),
+            },
+            ok => ok,
+        }
+    }
+
+    fn solve_loop(&mut self, max_changes: u32) -> Result<(), Fail> {
         self.clip();
         self.outer = 0;
         let mut last = f64::INFINITY;
-        // Once raised for a working set, the penalty is not lowered again in this solve.
+        // Once raised, the penalty is not lowered again in this solve.
         let mut raised = false;
         let mut aa = Anderson::new((0..self.m).map(|r| 1.0 / self.equil[self.n + r]).collect());
         loop {
@@ -825,6 +833,9 @@ impl Core {
             // Certified is not yet done: the residual is priced by the multipliers in the
             // objective, so it is driven to round-off unless that stops paying.
             let (ok, eq, rel) = self.certify();
+            if ok {
+                self.certified = Some((self.x.clone(), self.y.clone(), self.st.clone()));
+            }
             let slow = eq > MIN_PROGRESS * last;
             match ok {
                 true if rel <= TOL_EQ || self.outer >= MAX_OUTER => return Ok(()),
@@ -1228,9 +1239,9 @@ impl QpBackend for ActiveSetQp {
 /// Clarabel is set up only when needed (then once per outer iteration), so the fast path
 /// pays nothing for the fallback but a copy of the data. After a fallback the next QP is
 /// tried once more with the active-set method, started from the bounds that Clarabel's
-/// solution holds with clear multipliers; if that fails too, Clarabel solves the rest of
-/// the outer iteration, and the next outer iteration skips the (slow, and here failing)
-/// dual method. Failed attempts so cost at most two per outer iteration.
+/// solution holds with clear multipliers, its point and its multipliers; if that fails
+/// too, Clarabel solves the rest of the outer iteration. Failed attempts so cost at most
+/// two per outer iteration.
 #[derive(Default)]
 pub struct ActiveSetWithFallback {
     fast: ActiveSetQp,
@@ -1239,8 +1250,6 @@ pub struct ActiveSetWithFallback {
     reference_ready: bool,
     data: QpData,
     mode: Mode,
-    /// Clarabel solved a QP since the last setup.
-    fell_back: bool,
 }
 
 /// Which backend the next solve of this outer iteration uses.
@@ -1268,7 +1277,6 @@ impl QpBackend for ActiveSetWithFallback {
         validate(data)?;
         self.data.clone_from(data);
         self.reference_ready = false;
-        self.fell_back = false;
         self.mode = Mode::Fast;
         self.fast_ready = match self.fast.setup(data) {
             Ok(()) => true,
@@ -1300,7 +1308,6 @@ impl QpBackend for ActiveSetWithFallback {
         } else {
             Mode::Reference
         };
-        self.fell_back = true;
         if self.reference_ready {
             self.reference.update_q(&self.data.q);
         } else if let Err(e) = self.reference.setup(&self.data) {
@@ -1328,7 +1335,6 @@ impl QpBackend for ActiveSetWithFallback {
     }
 
     fn set_active_set(&mut self, status: Vec<i8>) {
-        self.fell_back = false;
         self.mode = Mode::Fast;
         self.fast.set_active_set(status)
     }
