@@ -414,7 +414,8 @@ impl Core {
                     .collect();
                 let settings = QDLDLSettingsBuilder::default()
                     .Dsigns(signs)
-                    .regularize_eps(1e-14)
+                    // Below every penalty, so QDLDL never replaces a pivot the penalty set.
+                    .regularize_eps(1e-20)
                     .regularize_delta(1e-9)
                     .build()
                     .expect("static QDLDL settings are valid");
