@@ -35,14 +35,38 @@ pub struct RunOptions {
 
 pub use multi::run_processes;
 
-/// Create the run folder with the resolved scenario; returns it and the steps to run.
-pub(crate) fn prepare_run(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(PathBuf, u32)> {
+/// A run folder held by this run: the lock on its `run.lock` lasts as long as the value,
+/// so that a second run into the same folder fails at once instead of tearing its files.
+pub(crate) struct RunFolder {
+    pub dir: PathBuf,
+    pub steps: u32,
+    _lock: std::fs::File,
+}
+
+/// Create and lock the run folder and write the resolved scenario into it.
+pub(crate) fn prepare_run(s: &Scenario, opts: &RunOptions) -> anyhow::Result<RunFolder> {
     let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(s));
     std::fs::create_dir_all(&dir)
         .with_context(|| format!("creating run folder {}", dir.display()))?;
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(dir.join("run.lock"))
+        .with_context(|| format!("creating {}", dir.join("run.lock").display()))?;
+    if lock.try_lock().is_err() {
+        anyhow::bail!(
+            "run folder {} is in use by another run; give this one another --out",
+            dir.display()
+        );
+    }
     std::fs::write(dir.join("scenario.toml"), s.to_toml())
         .context("writing the resolved scenario")?;
-    Ok((dir, opts.steps.unwrap_or(s.steps).min(s.steps)))
+    Ok(RunFolder {
+        dir,
+        steps: opts.steps.unwrap_or(s.steps).min(s.steps),
+        _lock: lock,
+    })
 }
 
 /// Record how the run ended, write `summary.json` and draw the figures. The summary is
@@ -81,7 +105,8 @@ pub fn default_run_dir(s: &Scenario) -> PathBuf {
 /// thread. Writes `scenario.toml`, `trajectories.csv` (step by step) and `summary.json`
 /// into the run folder, and returns the summary and the folder.
 pub fn run_in_process(s: &Scenario, opts: &RunOptions) -> anyhow::Result<(Summary, PathBuf)> {
-    let (dir, steps) = prepare_run(s, opts)?;
+    let folder = prepare_run(s, opts)?;
+    let (dir, steps) = (folder.dir.clone(), folder.steps);
     let mut summary = Summary::new(&s.name, "in-process", steps);
     let started = Instant::now();
     let result = closed_loop(s, steps, &dir, opts, &mut summary);

@@ -112,7 +112,8 @@ pub fn run_processes(
     opts: &RunOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<(Summary, PathBuf)> {
-    let (dir, steps) = crate::prepare_run(s, opts)?;
+    let folder = crate::prepare_run(s, opts)?;
+    let (dir, steps) = (folder.dir.clone(), folder.steps);
     let run = {
         use std::hash::{Hash, Hasher};
         let mut h = std::collections::hash_map::DefaultHasher::new();

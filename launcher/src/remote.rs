@@ -10,6 +10,16 @@ use std::time::{Duration, Instant};
 /// Send the request and wait until the launcher announces the new topology.
 pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
     let run = read_run_id(run_dir)?;
+    // The run's own resolved scenario says who exists; a request for anyone else could
+    // never be acknowledged.
+    let scenario = dyncoop_protocol::Scenario::load(&run_dir.join("scenario.toml"))?;
+    let ids = scenario.agent_ids();
+    if let Some(a) = agents.iter().find(|a| !ids.contains(a)) {
+        bail!(
+            "run {} has no agent {a} (its agents are {ids:?})",
+            run_dir.display()
+        );
+    }
     let ns = RunNamespace::for_run(run);
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;

@@ -196,6 +196,19 @@ fn remove_command_on_a_live_run_works() {
     let out = dir.join("run");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 3, &mut child);
+    // An agent the run does not have is refused at once, naming it.
+    let bad = launcher(&["remove", "--run", out.to_str().unwrap(), "99"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("no agent 99"),
+        "{err}"
+    );
+    // A second run into the same folder is refused while this one holds it.
+    let twin = run_cmd(&file, &out).output().unwrap();
+    let err = String::from_utf8_lossy(&twin.stderr);
+    assert!(!twin.status.success() && err.contains("in use"), "{err}");
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "5"])
         .spawn()
         .unwrap();

@@ -305,11 +305,16 @@ impl Scenario {
             message,
         };
         let (nx, nu) = (self.model.nx(), self.model.nu());
-        if self.name.trim().is_empty() || self.name.contains(['/', '\\']) {
+        // The name becomes a folder name under runs/: no separators, no hidden or
+        // parent folders.
+        if self.name.trim().is_empty()
+            || self.name.contains(['/', '\\'])
+            || self.name.starts_with('.')
+        {
             return Err(bad(
                 "name",
                 format!(
-                    "{:?} must be non-empty and contain no path separator",
+                    "{:?} must be non-empty, contain no path separator and not start with '.'",
                     self.name
                 ),
             ));
