@@ -199,9 +199,22 @@ fn read_steps(path: &Path) -> Vec<StepRecord> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Vec::new();
     };
-    // A line cut by a crash is skipped; every complete line is kept.
-    text.lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
+    // A line cut by a crash (the last, without its newline) is skipped; a complete line
+    // that does not read is reported, never dropped silently.
+    let complete = if text.ends_with('\n') {
+        text.as_str()
+    } else {
+        text.rsplit_once('\n').map_or("", |(head, _)| head)
+    };
+    complete
+        .lines()
+        .filter_map(|l| match serde_json::from_str(l) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "unreadable step record");
+                None
+            }
+        })
         .collect()
 }
 

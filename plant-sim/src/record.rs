@@ -3,14 +3,24 @@
 use dyncoop_protocol::AgentId;
 use serde::{Deserialize, Serialize};
 
+/// JSON has no NaN or infinity: serde_json writes them as `null`. Reading `null` back as
+/// NaN keeps such a step in the record (a failed solve's NaN cost must not make the
+/// step disappear from the summary).
+fn null_is_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// Cost parts summed over the live agents, each evaluated at the agent's local solution.
 #[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
 pub struct CostParts {
     /// Σ_i J_tr,i: tracking of the artificial references.
+    #[serde(deserialize_with = "null_is_nan")]
     pub tracking: f64,
     /// Σ_i W_i: the cooperation objective.
+    #[serde(deserialize_with = "null_is_nan")]
     pub cooperation: f64,
     /// Σ_i V_Δ,i: the change penalty (0 when omitted).
+    #[serde(deserialize_with = "null_is_nan")]
     pub change: f64,
 }
 
@@ -20,6 +30,7 @@ pub struct StepRecord {
     /// Step index.
     pub step: u32,
     /// Wall time of the whole step (all agents' d-SQP/ADMM), s.
+    #[serde(deserialize_with = "null_is_nan")]
     pub wall_time_s: f64,
     /// Cost parts.
     pub cost: CostParts,
@@ -30,13 +41,15 @@ pub struct StepRecord {
     /// Outer iterations (summed over agents) in which the constraint curvature was dropped.
     pub dropped_curvature: u32,
     /// Largest violation of an input bound by an applied input, SI (0 if none).
+    #[serde(deserialize_with = "null_is_nan")]
     pub max_input_violation: f64,
     /// Largest violation of a state bound by a plant state at this step, SI (0 if none).
+    #[serde(deserialize_with = "null_is_nan")]
     pub max_state_violation: f64,
     /// Live agents.
     pub agents: Vec<AgentId>,
     /// Mean over agents of the share of their step spent waiting for neighbours' messages.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_nan")]
     pub wait_share: f64,
     /// Local QPs the fast backend could not solve and Clarabel solved, summed over agents.
     #[serde(default)]
@@ -45,13 +58,13 @@ pub struct StepRecord {
     #[serde(default)]
     pub qp_iterations: u64,
     /// Mean over agents of the time in QP setups and solves, s.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_nan")]
     pub qp_time_s: f64,
     /// Mean over agents of the time in linearization and convexification, s.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_nan")]
     pub linearize_time_s: f64,
     /// Mean over agents of the time spent waiting for neighbours' messages, s.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "null_is_nan")]
     pub wait_time_s: f64,
 }
 
@@ -106,4 +119,31 @@ pub fn record_step(
         rec.wait_time_s += a.stats.wait_time * share;
     }
     rec
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_figures_survive_a_round_trip_works() {
+        let rec = StepRecord {
+            step: 3,
+            wall_time_s: 0.5,
+            cost: CostParts {
+                tracking: f64::NAN,
+                cooperation: f64::INFINITY,
+                change: 1.0,
+            },
+            qp_fallbacks: 100,
+            ..Default::default()
+        };
+        let line = serde_json::to_string(&rec).unwrap();
+        assert!(line.contains("null"), "{line}");
+        let back: StepRecord = serde_json::from_str(&line).unwrap();
+        assert_eq!(back.step, 3);
+        assert_eq!(back.qp_fallbacks, 100);
+        assert!(back.cost.tracking.is_nan() && back.cost.cooperation.is_nan());
+        assert_eq!(back.cost.change, 1.0);
+    }
 }
