@@ -87,6 +87,20 @@ impl IpcTransport {
                 continue;
             }
             let kind = m.payload.kind();
+            // Each kind is heard only from its rightful sender: control from the launcher,
+            // measurements from the plant, the data plane from the agent the header names.
+            let rightful = match kind {
+                Kind::Control => peer == "launcher",
+                Kind::Measurement => peer == "plant",
+                Kind::Proposal | Kind::Consensus | Kind::Plan => {
+                    peer == agent_name(m.header.sender)
+                }
+                _ => true,
+            };
+            if !rightful {
+                tracing::warn!(from = %peer, kind = ?kind, sender = m.header.sender, "dropping a message from a sender that may not send it");
+                continue;
+            }
             if let Payload::Proposal(p) = &m.payload {
                 if p.to != self.me {
                     continue;
@@ -290,6 +304,14 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
             let Some((_, xs)) = m.states.iter().find(|(a, _)| *a == id) else {
                 continue;
             };
+            if xs.len() != 4 || xs.iter().any(|v| !v.is_finite()) {
+                tracing::warn!(
+                    step = h.step,
+                    states = xs.len(),
+                    "dropping a measurement that is not 4 finite states"
+                );
+                continue;
+            }
             let x = setup
                 .model
                 .scaling

@@ -308,3 +308,78 @@ fn satellites_short_file_is_bit_identical_works() {
             == std::fs::read(dir.join("ip/trajectories.csv")).unwrap()
     );
 }
+
+/// A local process that finds the run's services and speaks on them in others' names:
+/// a second publisher on the plant's service sends malformed measurements and an
+/// actuation in agent 1's name; one on agent 2's service sends Shutdown to everyone and a
+/// one-input actuation. Everything it sends is dropped, and the run's trajectories are
+/// bit-identical to an undisturbed run.
+#[test]
+fn hostile_messages_are_dropped_works() {
+    use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
+    use dyncoop_protocol::{Actuation, Control, Measurement, Message, Payload};
+    let (file, dir) = light_scenario("hostile", 30, false);
+    run(&file, &dir.join("clean"), &[]);
+    let out = dir.join("attacked");
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
+    wait_for_steps(&out, 2, &mut child);
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let run_id = run_json["run"].as_u64().unwrap();
+    let ns = RunNamespace::for_run(run_id);
+    let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
+    let mut fake_plant = Endpoint::new(&ns, "plant").unwrap();
+    let mut fake_agent = Endpoint::new(&ns, "agent-2").unwrap();
+    for a in agents {
+        fake_plant.connect(a).unwrap();
+        fake_agent.connect(a).unwrap();
+    }
+    fake_plant.connect("plant").unwrap();
+    fake_agent.connect("plant").unwrap();
+    let act = |input: Vec<f64>| Actuation {
+        input,
+        predicted_states: Vec::new(),
+        cooperation_output: Vec::new(),
+        stats: Default::default(),
+    };
+    // Attack every step until the run ends, with the steps under way and next.
+    let until = Instant::now() + WATCHDOG;
+    let mut sent = 0;
+    while child.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < until, "attacked run did not end");
+        let done = std::fs::read_to_string(out.join("steps.jsonl"))
+            .map(|t| t.lines().count() as u32)
+            .unwrap_or(0);
+        for step in [done, done + 1] {
+            let short = Measurement {
+                states: (1..=5).map(|a| (a, vec![1.0, 2.0, 3.0])).collect(),
+            };
+            let nan = Measurement {
+                states: (1..=5).map(|a| (a, vec![f64::NAN; 4])).collect(),
+            };
+            for m in [short, nan] {
+                let msg = Message::control(run_id, 0, 0, step, Payload::Measurement(m));
+                fake_plant.send(&msg, &agents).unwrap();
+            }
+            let forged =
+                Message::control(run_id, 1, 0, step, Payload::Actuation(act(vec![0.2; 2])));
+            fake_plant.send(&forged, &["plant"]).unwrap();
+            let stop = Message::control(run_id, 2, 0, step, Payload::Control(Control::Shutdown));
+            fake_agent
+                .send(&stop, &["agent-1", "agent-3", "plant"])
+                .unwrap();
+            let one = Message::control(run_id, 2, 0, step, Payload::Actuation(act(vec![0.1])));
+            fake_agent.send(&one, &["plant"]).unwrap();
+            sent += 1;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(sent > 10, "the attack ran only {sent} rounds");
+    assert!(wait(child, "attacked run").success());
+    assert_eq!(summary(&out)["steps_done"], 30, "{}", summary(&out));
+    assert!(
+        std::fs::read(dir.join("clean/trajectories.csv")).unwrap()
+            == std::fs::read(out.join("trajectories.csv")).unwrap(),
+        "the attacked run's trajectories differ from the clean run's"
+    );
+}

@@ -220,12 +220,24 @@ fn collect(
             }
         };
         match m.payload {
+            // An actuation counts only from the agent it names, on that agent's own
+            // service, with one finite value per input.
             Payload::Actuation(a)
                 if m.header.step == step
                     && in_progress == Some(step)
                     && st.live.contains(&m.header.sender) =>
             {
-                got.insert(m.header.sender, (m.header.epoch, a));
+                if peer != agent_name(m.header.sender) {
+                    tracing::warn!(from = %peer, sender = m.header.sender, "dropping an actuation sent in another agent's name");
+                } else if a.input.len() != 2 || a.input.iter().any(|v| !v.is_finite()) {
+                    tracing::warn!(from = %peer, inputs = a.input.len(), "dropping an actuation that is not 2 finite inputs");
+                } else {
+                    got.insert(m.header.sender, (m.header.epoch, a));
+                }
+            }
+            // Control only from the launcher.
+            Payload::Control(_) if peer != "launcher" => {
+                tracing::warn!(from = %peer, "dropping a control message not from the launcher");
             }
             Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
             Payload::Control(c @ Control::Topology { .. }) => st.pending.push_back(c),
