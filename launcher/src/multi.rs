@@ -361,7 +361,9 @@ fn supervise_inner(
     )?;
     let mut latest = 0u32;
     let mut announced: BTreeSet<u32> = BTreeSet::new();
-    let mut removed_by_us: BTreeSet<AgentId> = BTreeSet::new();
+    // Agents we removed, and the first step without them: until then they are still
+    // needed, and a crash of theirs is a failure like any other.
+    let mut removed_by_us: BTreeMap<AgentId, u32> = BTreeMap::new();
     let progress = crate::progress::Progress::new(steps, opts.progress);
     let mut tail = Tail::new(dir.join("steps.jsonl"));
     loop {
@@ -417,7 +419,7 @@ fn supervise_inner(
                     .copied()
                     .filter(|a| l.alive.contains(a))
                     .collect();
-                removed_by_us.extend(&gone);
+                removed_by_us.extend(gone.iter().map(|&a| (a, ev.step)));
                 let epoch = l.announce(s, ev.step, &gone, "scripted")?;
                 summary.events.push(EventRecord {
                     step: ev.step,
@@ -436,7 +438,7 @@ fn supervise_inner(
                 );
                 continue;
             }
-            removed_by_us.extend(&gone);
+            removed_by_us.extend(gone.iter().map(|&a| (a, latest + 1)));
             let epoch = l.announce(s, latest + 1, &gone, "command")?;
             summary.events.push(EventRecord {
                 step: latest + 1,
@@ -461,14 +463,32 @@ fn supervise_inner(
                 );
             }
             let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);
-            if removed_by_us.contains(&id) || !l.alive.contains(&id) {
+            // A removed agent exits cleanly once its removal is in effect. One that dies
+            // before (its removal pending, the step under way still waiting for it) is a
+            // failure: the step is solved again without it, and so without the others of
+            // its pending removal, which leave one step early.
+            let pending = match removed_by_us.get(&id) {
+                Some(&from) => !status.success() && latest < from,
+                None => false,
+            };
+            if !pending && (removed_by_us.contains_key(&id) || !l.alive.contains(&id)) {
                 continue;
             }
-            if l.alive.len() == 1 {
+            if l.alive.iter().all(|&a| a == id) {
                 bail!("the last agent ({name}) failed ({status})");
             }
-            tracing::warn!(agent = id, %status, step = latest, "agent failed; re-forming the topology");
+            tracing::warn!(agent = id, %status, step = latest, pending, "agent failed; re-forming the topology");
             let epoch = l.announce(s, latest, &[id], "failure")?;
+            if pending {
+                let early: Vec<AgentId> = removed_by_us
+                    .iter()
+                    .filter(|&(_, &from)| from > latest)
+                    .map(|(&a, _)| a)
+                    .collect();
+                for a in early {
+                    removed_by_us.insert(a, latest);
+                }
+            }
             summary.failures.push(FailureRecord {
                 agent: id,
                 step: latest,

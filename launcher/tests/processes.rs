@@ -383,3 +383,39 @@ fn hostile_messages_are_dropped_works() {
         "the attacked run's trajectories differ from the clean run's"
     );
 }
+
+/// An agent killed right after `launcher remove` named it, while its removal is still
+/// pending and the step under way still needs it: a failure like any other, no hang.
+#[test]
+fn kill_during_a_pending_removal_is_survived_works() {
+    let (file, dir) = light_scenario("pending", 12, false);
+    let out = dir.join("run");
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
+    wait_for_steps(&out, 4, &mut child);
+    let pid = pids(&out)["agent-2"].as_u64().unwrap();
+    let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "2"])
+        .spawn()
+        .unwrap();
+    assert!(wait(rm, "launcher remove").success());
+    assert!(Command::new("kill")
+        .args(["-9", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let status = wait(child, "launcher run with a pending removal killed");
+    assert!(status.success(), "{}", summary(&out));
+    let s = summary(&out);
+    assert_eq!(s["steps_done"], 12, "{s}");
+    let r = rows(&out);
+    for agent in [1, 3, 4, 5] {
+        assert_eq!(r.iter().filter(|(_, a)| *a == agent).count(), 12, "{s}");
+    }
+    // Nobody waited for the dead agent past the deadline.
+    let worst = s["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["wall_time_s"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(worst < 10.0, "a step took {worst} s: {s}");
+}
