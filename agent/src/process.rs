@@ -39,6 +39,9 @@ pub struct IpcTransport {
     pub epoch: u32,
     /// Neighbours in [`epoch`](Self::epoch).
     pub neighbours: std::collections::BTreeSet<AgentId>,
+    /// When this agent last published anything: the launcher hears every message on the
+    /// agent's service and takes half a deadline of silence for a hang.
+    last_sent: Instant,
 }
 
 /// Whether `c` must interrupt the solve of step `in_progress`.
@@ -64,6 +67,30 @@ impl IpcTransport {
             in_progress: None,
             epoch: 0,
             neighbours: Default::default(),
+            last_sent: Instant::now(),
+        }
+    }
+
+    /// Interval of [`Payload::Alive`] while the agent has nothing else to send: well
+    /// inside the half deadline after which the launcher declares it hung.
+    fn alive_every(&self) -> Duration {
+        self.deadline / 8
+    }
+
+    /// Publish [`Payload::Alive`] if nothing was sent for [`alive_every`](Self::alive_every).
+    fn keep_alive(&mut self) {
+        if self.last_sent.elapsed() >= self.alive_every() {
+            let m = Message::control(
+                self.run,
+                self.me,
+                self.epoch,
+                self.in_progress.unwrap_or(0),
+                Payload::Alive,
+            );
+            if let Err(e) = self.ep.send(&m, &[]) {
+                tracing::warn!(error = %e, "could not send a keep-alive");
+            }
+            self.last_sent = Instant::now();
         }
     }
 
@@ -139,8 +166,15 @@ impl IpcTransport {
 
     /// Block until something arrives or `timeout` passes.
     pub fn wait(&mut self, timeout: Duration) {
-        self.ep.wait(timeout);
+        self.keep_alive();
+        self.ep.wait(timeout.min(self.alive_every()));
         self.pump();
+    }
+
+    /// Send `msg` to the named processes (plant, launcher), counting as a sign of life.
+    pub fn send_to(&mut self, msg: &Message, to: &[&str]) -> Result<usize, IpcError> {
+        self.last_sent = Instant::now();
+        self.ep.send(msg, to)
     }
 
     /// Forget buffered data-plane messages (after a topology change: they belong to the old
@@ -168,6 +202,7 @@ impl Transport for IpcTransport {
         let fresh = matches!(msg.payload, Payload::Proposal(_)) || self.last_broadcast != Some(key);
         let bytes = if fresh {
             self.last_broadcast = Some(key);
+            self.last_sent = Instant::now();
             self.ep
                 .send(msg, &[receiver.as_str()])
                 .map_err(|e| TransportError::Failed(e.to_string()))?
@@ -197,7 +232,9 @@ impl Transport for IpcTransport {
             if let Some(m) = self.pending.remove(&key) {
                 return Ok(m);
             }
-            if !self.ep.wait_until(until) {
+            self.keep_alive();
+            let slice = (Instant::now() + self.alive_every()).min(until);
+            if !self.ep.wait_until(slice) && Instant::now() >= until {
                 self.pump();
                 if let Some(m) = self.pending.remove(&key) {
                     return Ok(m);
@@ -252,8 +289,7 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     tr.set_topology(0, &solver.layout().neighbours());
     let hello =
         |step: u32, epoch: u32, payload: Payload| Message::control(run, id, epoch, step, payload);
-    tr.endpoint()
-        .send(&hello(0, 0, Payload::Ready), &["launcher"])?;
+    tr.send_to(&hello(0, 0, Payload::Ready), &["launcher"])?;
     // The step being solved: its measurement and the solver state at its start.
     let mut current: Option<(u32, SVector<f64, 4>, SolverState)> = None;
     let mut started = false;
@@ -390,7 +426,7 @@ fn solve(
                     .to_vec(),
                 stats: r.stats(),
             };
-            tr.endpoint().send(
+            tr.send_to(
                 &hello(step, solver.epoch(), Payload::Actuation(act)),
                 &["plant"],
             )?;

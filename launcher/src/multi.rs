@@ -364,6 +364,13 @@ fn supervise_inner(
     // Agents we removed, and the first step without them: until then they are still
     // needed, and a crash of theirs is a failure like any other.
     let mut removed_by_us: BTreeMap<AgentId, u32> = BTreeMap::new();
+    // Every agent's service is heard here: an agent silent for half the deadline (agents
+    // publish a keep-alive every eighth of it while idle) is hung, and killed, so that
+    // its neighbours, whose own waits end at the full deadline, re-solve without it.
+    let mut last_heard: BTreeMap<AgentId, Instant> =
+        all.iter().map(|&a| (a, Instant::now())).collect();
+    let mut hung: BTreeSet<AgentId> = BTreeSet::new();
+    let silence = Duration::from_secs_f64(s.runtime.deadline_s / 2.0);
     let progress = crate::progress::Progress::new(steps, opts.progress);
     let mut tail = Tail::new(dir.join("steps.jsonl"));
     loop {
@@ -374,6 +381,12 @@ fn supervise_inner(
         let mut finished = None;
         let mut requests = Vec::new();
         for (peer, _, m) in l.ep.drain() {
+            if let Some(id) = peer
+                .strip_prefix("agent-")
+                .and_then(|v| v.parse::<AgentId>().ok())
+            {
+                last_heard.insert(id, Instant::now());
+            }
             let Ok(m) = m else { continue };
             match m.payload {
                 Payload::Measurement(_) if peer == "plant" => {
@@ -447,6 +460,22 @@ fn supervise_inner(
                 epoch,
             });
         }
+        for (&id, heard) in &last_heard {
+            let name = agent_name(id);
+            if hung.contains(&id) || heard.elapsed() < silence {
+                continue;
+            }
+            if let Some(c) = children.get_mut(&name) {
+                tracing::warn!(
+                    agent = id,
+                    silent_s = heard.elapsed().as_secs_f64(),
+                    step = latest,
+                    "agent hung; killing it"
+                );
+                let _ = c.kill();
+                hung.insert(id);
+            }
+        }
         // Failures: a process that exits without being told to.
         let mut dead = Vec::new();
         for (name, c) in children.iter_mut() {
@@ -489,10 +518,15 @@ fn supervise_inner(
                     removed_by_us.insert(a, latest);
                 }
             }
+            let status = if hung.contains(&id) {
+                format!("no message within {} s (killed)", silence.as_secs_f64())
+            } else {
+                status.to_string()
+            };
             summary.failures.push(FailureRecord {
                 agent: id,
                 step: latest,
-                status: status.to_string(),
+                status,
                 epoch,
             });
             summary.events.push(EventRecord {

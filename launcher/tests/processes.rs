@@ -419,3 +419,46 @@ fn kill_during_a_pending_removal_is_survived_works() {
         .fold(0.0, f64::max);
     assert!(worst < 10.0, "a step took {worst} s: {s}");
 }
+
+/// An agent that stops (SIGSTOP) without exiting is declared hung after half the
+/// deadline of silence, killed, and recorded; the others finish the run without waiting
+/// for the step timeout.
+#[test]
+fn a_hung_agent_is_killed_and_survived_works() {
+    let (file, dir) = light_scenario("hung", 10, false);
+    let out = dir.join("run");
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
+    wait_for_steps(&out, 4, &mut child);
+    let pid = pids(&out)["agent-3"].as_u64().unwrap();
+    assert!(Command::new("kill")
+        .args(["-STOP", &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
+    let status = wait(child, "launcher run with a stopped agent");
+    assert!(status.success(), "{}", summary(&out));
+    let s = summary(&out);
+    let f = &s["failures"][0];
+    assert_eq!(f["agent"], 3, "{s}");
+    assert!(
+        f["status"]
+            .as_str()
+            .unwrap()
+            .contains("no message within 5 s"),
+        "{s}"
+    );
+    let r = rows(&out);
+    for agent in [1, 2, 4, 5] {
+        assert_eq!(r.iter().filter(|(_, a)| *a == agent).count(), 10, "{s}");
+    }
+    let worst = s["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["wall_time_s"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 10.0,
+        "a step took {worst} s, past the 10 s deadline: {s}"
+    );
+}

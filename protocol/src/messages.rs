@@ -5,7 +5,7 @@ use crate::AgentId;
 use serde::{Deserialize, Serialize};
 
 /// Version of the message layout; a peer with another version is rejected on decode.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// Carried by every message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -156,6 +156,9 @@ pub enum Payload {
         /// The agents.
         agents: Vec<AgentId>,
     },
+    /// An agent is alive while it has nothing else to send (to the launcher, which kills
+    /// an agent that stays silent for half the deadline).
+    Alive,
 }
 
 /// The kind of a payload, as a key for matching messages to the wait that expects them.
@@ -173,7 +176,8 @@ pub enum Kind {
     Actuation,
     /// [`Payload::Control`].
     Control,
-    /// [`Payload::Ready`], [`Payload::Finished`], [`Payload::RemoveRequest`].
+    /// [`Payload::Ready`], [`Payload::Finished`], [`Payload::RemoveRequest`],
+    /// [`Payload::Alive`].
     Lifecycle,
 }
 
@@ -196,9 +200,10 @@ impl Payload {
             Payload::Measurement(_) => Kind::Measurement,
             Payload::Actuation(_) => Kind::Actuation,
             Payload::Control(_) => Kind::Control,
-            Payload::Ready | Payload::Finished { .. } | Payload::RemoveRequest { .. } => {
-                Kind::Lifecycle
-            }
+            Payload::Ready
+            | Payload::Finished { .. }
+            | Payload::RemoveRequest { .. }
+            | Payload::Alive => Kind::Lifecycle,
         }
     }
 }
