@@ -114,6 +114,44 @@ fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
+/// Send `signal` (e.g. `-9`, `-STOP`) to one process of the run.
+fn signal(dir: &Path, process: &str, signal: &str) {
+    let pid = pids(dir)[process].as_u64().unwrap();
+    assert!(Command::new("kill")
+        .args([signal, &pid.to_string()])
+        .status()
+        .unwrap()
+        .success());
+}
+
+/// Every survivor has a row for every step.
+fn assert_survivors(dir: &Path, survivors: &[u32], steps: usize) {
+    let r = rows(dir);
+    for &agent in survivors {
+        assert_eq!(
+            r.iter().filter(|(_, a)| *a == agent).count(),
+            steps,
+            "survivor {agent} misses steps: {}",
+            summary(dir)
+        );
+    }
+}
+
+/// Nobody waited past the light scenario's 10 s deadline: every step took less.
+fn assert_no_step_waited_out(dir: &Path) {
+    let s = summary(dir);
+    let worst = s["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["wall_time_s"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 10.0,
+        "a step took {worst} s, past the 10 s deadline: {s}"
+    );
+}
+
 #[test]
 fn processes_match_in_process_and_removal_takes_effect_works() {
     let (file, dir) = light_scenario("identical", 18, true);
@@ -148,13 +186,7 @@ fn sigkill_of_an_agent_is_survived_works() {
     let out = dir.join("run");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 4, &mut child);
-    let pids = pids(&out);
-    let pid = pids["agent-3"].as_u64().unwrap();
-    assert!(Command::new("kill")
-        .args(["-9", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success());
+    signal(&out, "agent-3", "-9");
     let status = wait(child, "launcher run with a killed agent");
     assert!(
         status.success(),
@@ -165,29 +197,12 @@ fn sigkill_of_an_agent_is_survived_works() {
     let f = &s["failures"][0];
     assert_eq!(f["agent"], 3, "summary names the failure: {s}");
     let failed_at = f["step"].as_u64().unwrap() as u32;
-    let r = rows(&out);
-    for agent in [1, 2, 4, 5] {
-        assert_eq!(
-            r.iter().filter(|(_, a)| *a == agent).count(),
-            12,
-            "survivor {agent} misses steps"
-        );
-    }
-    assert!(r
+    assert_survivors(&out, &[1, 2, 4, 5], 12);
+    assert!(rows(&out)
         .iter()
         .filter(|(_, a)| *a == 3)
         .all(|(st, _)| *st < failed_at + 1));
-    // Nobody waited past the deadline: the step that was interrupted took less than it.
-    let worst = s["per_step"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["wall_time_s"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    assert!(
-        worst < 10.0,
-        "a step took {worst} s, longer than the 10 s deadline"
-    );
+    assert_no_step_waited_out(&out);
 }
 
 #[test]
@@ -392,32 +407,17 @@ fn kill_during_a_pending_removal_is_survived_works() {
     let out = dir.join("run");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 4, &mut child);
-    let pid = pids(&out)["agent-2"].as_u64().unwrap();
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "2"])
         .spawn()
         .unwrap();
     assert!(wait(rm, "launcher remove").success());
-    assert!(Command::new("kill")
-        .args(["-9", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success());
+    signal(&out, "agent-2", "-9");
     let status = wait(child, "launcher run with a pending removal killed");
     assert!(status.success(), "{}", summary(&out));
     let s = summary(&out);
     assert_eq!(s["steps_done"], 12, "{s}");
-    let r = rows(&out);
-    for agent in [1, 3, 4, 5] {
-        assert_eq!(r.iter().filter(|(_, a)| *a == agent).count(), 12, "{s}");
-    }
-    // Nobody waited for the dead agent past the deadline.
-    let worst = s["per_step"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["wall_time_s"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    assert!(worst < 10.0, "a step took {worst} s: {s}");
+    assert_survivors(&out, &[1, 3, 4, 5], 12);
+    assert_no_step_waited_out(&out);
 }
 
 /// An agent that stops (SIGSTOP) without exiting is declared hung after half the
@@ -429,12 +429,7 @@ fn a_hung_agent_is_killed_and_survived_works() {
     let out = dir.join("run");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, 4, &mut child);
-    let pid = pids(&out)["agent-3"].as_u64().unwrap();
-    assert!(Command::new("kill")
-        .args(["-STOP", &pid.to_string()])
-        .status()
-        .unwrap()
-        .success());
+    signal(&out, "agent-3", "-STOP");
     let status = wait(child, "launcher run with a stopped agent");
     assert!(status.success(), "{}", summary(&out));
     let s = summary(&out);
@@ -447,18 +442,6 @@ fn a_hung_agent_is_killed_and_survived_works() {
             .contains("no message within 5 s"),
         "{s}"
     );
-    let r = rows(&out);
-    for agent in [1, 2, 4, 5] {
-        assert_eq!(r.iter().filter(|(_, a)| *a == agent).count(), 10, "{s}");
-    }
-    let worst = s["per_step"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["wall_time_s"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    assert!(
-        worst < 10.0,
-        "a step took {worst} s, past the 10 s deadline: {s}"
-    );
+    assert_survivors(&out, &[1, 2, 4, 5], 10);
+    assert_no_step_waited_out(&out);
 }
