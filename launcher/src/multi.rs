@@ -486,9 +486,27 @@ fn supervise_inner(
         for (name, status) in dead {
             children.remove(&name);
             if name == "plant" {
+                // A panic goes to stderr, not to the log: show its end here.
+                let stderr = dir.join("plant.stderr");
+                let tail: Vec<String> = std::fs::read_to_string(&stderr)
+                    .unwrap_or_default()
+                    .lines()
+                    .rev()
+                    .take(5)
+                    .map(str::to_string)
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .rev()
+                    .collect();
                 bail!(
-                    "the plant exited ({status}) at step {latest}; see {}",
-                    dir.join("plant.log").display()
+                    "the plant exited ({status}) at step {latest}; see {} and {}{}",
+                    dir.join("plant.log").display(),
+                    stderr.display(),
+                    if tail.is_empty() {
+                        String::new()
+                    } else {
+                        format!(", which ends:\n{}", tail.join("\n"))
+                    }
                 );
             }
             let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);

@@ -149,11 +149,13 @@ pub fn run_plant(
                 break;
             }
             if started.elapsed() > step_timeout {
+                // Missing: no answer in the current epoch (an answer for an older
+                // topology does not count, as in the loop's condition).
                 let missing = st
                     .live
                     .iter()
                     .copied()
-                    .filter(|a| !got.contains_key(a))
+                    .filter(|a| got.get(a).is_none_or(|(e, _)| *e != st.epoch))
                     .collect();
                 return Err(PlantProcessError::Stalled {
                     step: t,

@@ -10,12 +10,13 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
+    #[error("{file}: cannot read: {error}")]
     Io {
         /// Path of the scenario file.
         file: String,
-        /// Underlying error.
-        source: std::io::Error,
+        /// Underlying error (in the message, not a `source`: an error chain printed in
+        /// full would repeat it).
+        error: std::io::Error,
     },
     /// Not valid TOML, or a field of the wrong type, unknown or missing.
     #[error("{file}: {message}")]
@@ -275,9 +276,9 @@ impl Scenario {
     /// Read, parse and validate a scenario file.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| ScenarioError::Io {
             file: file.clone(),
-            source,
+            error,
         })?;
         Self::parse(&text, &file)
     }
