@@ -483,6 +483,21 @@ fn supervise_inner(
                 dead.push((name.clone(), status));
             }
         }
+        // Ctrl-C reaches the whole process group: children dying of SIGINT are the user's
+        // interruption, not failures, once the launcher's own signal has arrived too.
+        if dead.iter().any(|(_, st)| {
+            use std::os::unix::process::ExitStatusExt;
+            st.signal() == Some(libc_sigint())
+        }) {
+            let until = Instant::now() + Duration::from_millis(500);
+            while !stop.load(Ordering::SeqCst) && Instant::now() < until {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if stop.load(Ordering::SeqCst) {
+                l.broadcast(latest, Control::Shutdown, &all)?;
+                bail!("interrupted by the user at step {latest}");
+            }
+        }
         for (name, status) in dead {
             children.remove(&name);
             if name == "plant" {
@@ -556,4 +571,9 @@ fn supervise_inner(
         }
         l.ep.wait(Duration::from_millis(100));
     }
+}
+
+/// SIGINT's number (2 on every Unix this runs on; no libc dependency for one constant).
+const fn libc_sigint() -> i32 {
+    2
 }

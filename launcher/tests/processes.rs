@@ -445,3 +445,25 @@ fn a_hung_agent_is_killed_and_survived_works() {
     assert_survivors(&out, &[1, 2, 4, 5], 10);
     assert_no_step_waited_out(&out);
 }
+
+/// Ctrl-C reaches the whole process group: the run ends as interrupted, with no agent
+/// recorded as failed, and the steps done so far are kept.
+#[test]
+fn ctrl_c_to_the_group_is_an_interruption_not_a_failure_works() {
+    use std::os::unix::process::CommandExt;
+    let (file, dir) = light_scenario("ctrlc", 200, false);
+    let out = dir.join("run");
+    let mut child = run_cmd(&file, &out).process_group(0).spawn().unwrap();
+    wait_for_steps(&out, 3, &mut child);
+    assert!(Command::new("kill")
+        .args(["-INT", "--", &format!("-{}", child.id())])
+        .status()
+        .unwrap()
+        .success());
+    let status = wait(child, "interrupted run");
+    assert!(!status.success());
+    let s = summary(&out);
+    assert_eq!(s["failures"].as_array().unwrap().len(), 0, "{s}");
+    assert!(s["error"].as_str().unwrap().contains("interrupted"), "{s}");
+    assert!(s["steps_done"].as_u64().unwrap() >= 3, "{s}");
+}
