@@ -287,7 +287,7 @@ impl Scenario {
     pub fn parse(text: &str, file: &str) -> Result<Self, ScenarioError> {
         let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
             file: file.to_string(),
-            message: e.to_string(),
+            message: shorten(&e.to_string()),
         })?;
         s.validate(file)?;
         Ok(s)
@@ -555,6 +555,27 @@ impl Scenario {
         out
     }
 }
+
+/// The parser quotes the offending line; a line of megabytes (a huge string value) must
+/// not be echoed whole. Each line of the message is cut to [`MAX_MESSAGE_LINE`] characters.
+fn shorten(message: &str) -> String {
+    message
+        .lines()
+        .map(|l| {
+            let n = l.chars().count();
+            if n <= MAX_MESSAGE_LINE {
+                l.to_string()
+            } else {
+                let head: String = l.chars().take(MAX_MESSAGE_LINE).collect();
+                format!("{head}… ({} more characters)", n - MAX_MESSAGE_LINE)
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Longest line of a parse error message, characters.
+const MAX_MESSAGE_LINE: usize = 200;
 
 /// Limits on sizes that pass as numbers but cannot run: a horizon of 1e9 aborts on
 /// allocation, 4e9 substeps never finish a step.

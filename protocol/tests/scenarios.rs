@@ -72,3 +72,21 @@ fn deorbit_reconnects_the_chain_works() {
         vec![(1, vec![3]), (3, vec![1, 5]), (5, vec![3])]
     );
 }
+
+/// An unknown field holding a huge string is named, but the string is not echoed whole.
+#[test]
+fn huge_unknown_field_is_not_echoed_works() {
+    let text = std::fs::read_to_string(dir("").join("satellites_short.toml")).unwrap();
+    let huge = "x".repeat(5_000_000);
+    let text = text.replace(
+        "steps = 40",
+        &format!("steps = 40\nbogus_field = \"{huge}\""),
+    );
+    let err = Scenario::parse(&text, "huge.toml").unwrap_err().to_string();
+    assert!(
+        err.contains("bogus_field"),
+        "{}",
+        &err[..err.len().min(500)]
+    );
+    assert!(err.len() < 5_000, "the error is {} bytes long", err.len());
+}
