@@ -112,6 +112,17 @@ pub fn run_processes(
     opts: &RunOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<(Summary, PathBuf)> {
+    let most = dyncoop_protocol::ipc::MAX_SUBSCRIBERS - 1;
+    if s.agents.len() > most {
+        bail!(
+            "{} has {} agents; a process run holds at most {most} (each agent's messages \
+             reach every other agent, the plant and the launcher, and a service has at most \
+             {} subscribers); run it with --in-process",
+            s.name,
+            s.agents.len(),
+            dyncoop_protocol::ipc::MAX_SUBSCRIBERS
+        );
+    }
     let folder = crate::prepare_run(s, opts)?;
     let (dir, steps) = (folder.dir.clone(), folder.steps);
     let run = {

@@ -62,7 +62,7 @@ impl RunNamespace {
             .set_root_path(&Path::new(self.root.as_bytes()).map_err(err("root path"))?);
         let ps = &mut c.defaults.publish_subscribe;
         ps.max_publishers = 2;
-        ps.max_subscribers = 32;
+        ps.max_subscribers = MAX_SUBSCRIBERS;
         ps.max_nodes = 40;
         ps.subscriber_max_buffer_size = BUFFER;
         ps.subscriber_max_borrowed_samples = 4;
@@ -130,6 +130,12 @@ impl RunNamespace {
         let _ = std::fs::remove_dir_all(&self.root);
     }
 }
+
+/// Subscribers per service. Every agent's service is heard by every other agent, the
+/// plant and the launcher, so a process run holds at most `MAX_SUBSCRIBERS − 1` agents.
+/// (Larger caps cost shared memory on every publisher; subscribing to neighbours only
+/// would lift the limit.)
+pub const MAX_SUBSCRIBERS: usize = 32;
 
 /// Messages a subscriber may hold before the oldest is overwritten. A peer is at most a few
 /// ADMM iterations ahead of a receiver (each iteration needs the receiver's reply), so a
