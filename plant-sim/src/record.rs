@@ -54,7 +54,8 @@ pub struct StepRecord {
     /// Local QPs the fast backend could not solve and Clarabel solved, summed over agents.
     #[serde(default)]
     pub qp_backend_fallbacks: u32,
-    /// QP backend iterations (active-set changes or interior-point iterations), summed.
+    /// QP backend iterations (working-set changes plus multiplier updates, or
+    /// interior-point iterations), summed.
     #[serde(default)]
     pub qp_iterations: u64,
     /// Mean over agents of the time in QP setups and solves, s.

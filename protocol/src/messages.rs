@@ -80,7 +80,8 @@ pub struct StepStats {
     pub qp_fallbacks: u32,
     /// QPs the fast backend could not solve and Clarabel solved instead.
     pub qp_backend_fallbacks: u32,
-    /// QP backend iterations (active-set changes or interior-point iterations).
+    /// QP backend iterations (working-set changes plus multiplier updates, or
+    /// interior-point iterations).
     pub qp_iterations: u64,
     /// Outer iterations whose constraint curvature was dropped.
     pub dropped_curvature: u32,
