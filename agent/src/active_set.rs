@@ -611,7 +611,9 @@ impl Core {
         self.kkt_solve_once(rx, ry, &mut dx, &mut y)?;
         let mut ddx = vec![0.0; n];
         let mut dy = vec![0.0; m];
-        let mut best: Option<(f64, Vec<f64>, Vec<f64>)> = None;
+        // The iterate before the last correction, for when that correction did not pay.
+        let (mut prev_dx, mut prev_y) = (vec![0.0; n], vec![0.0; m]);
+        let mut last = f64::INFINITY;
         for step in 0..=MAX_REFINE {
             let (res_x, res_y, scale) = self.residual(rx, ry, &dx, &y);
             let err = res_x
@@ -622,17 +624,20 @@ impl Core {
                 return Err(Fail::Numerical("non-finite KKT solution"));
             }
             let err_rel = err / scale;
-            let last = best.as_ref().map_or(f64::INFINITY, |b| b.0);
             // Stop at the target, or when refinement gains less than 10 % a step: that is
-            // the round-off floor of this system. The best iterate is the answer.
-            let stalled = err_rel > 0.9 * last;
-            if !stalled {
-                best = Some((err_rel, dx.clone(), y.clone()));
+            // the round-off floor of this system, and the iterate before is the answer.
+            if err_rel > 0.9 * last {
+                std::mem::swap(&mut dx, &mut prev_dx);
+                std::mem::swap(&mut y, &mut prev_y);
+                break;
             }
-            if err_rel <= TOL_REFINE || stalled || step == MAX_REFINE {
+            last = err_rel;
+            if err_rel <= TOL_REFINE || step == MAX_REFINE {
                 break;
             }
             self.kkt_solve_once(&res_x, &res_y, &mut ddx, &mut dy)?;
+            prev_dx.copy_from_slice(&dx);
+            prev_y.copy_from_slice(&y);
             for k in 0..n {
                 dx[k] += ddx[k];
             }
@@ -640,12 +645,11 @@ impl Core {
                 y[r] += dy[r];
             }
         }
-        let (err_rel, dx, y) = best.expect("the first iterate is kept");
-        if err_rel <= TOL_ACCEPT {
+        if last <= TOL_ACCEPT {
             Ok((dx, y))
         } else {
             tracing::debug!(
-                residual = err_rel,
+                residual = last,
                 border = self.items.len(),
                 "KKT refinement stalled"
             );
@@ -1173,9 +1177,7 @@ impl QpBackend for ActiveSetQp {
             sol.status = QpStatus::NumericalError;
             return sol;
         }
-        let mut qr = Vec::new();
-        self.pre.reduced_q(&self.q_full, &mut qr);
-        self.core.q = qr;
+        self.pre.reduced_q(&self.q_full, &mut self.core.q);
         self.core.changes = 0;
         let max_changes = (2 * self.core.n + 50) as u32;
         let mut result = self.core.solve(max_changes);

@@ -94,11 +94,6 @@ impl IpcTransport {
         }
     }
 
-    /// The endpoint (to send to the plant or launcher).
-    pub fn endpoint(&mut self) -> &mut Endpoint {
-        &mut self.ep
-    }
-
     /// Move everything received into the queues.
     pub fn pump(&mut self) {
         for (peer, bytes, m) in self.ep.drain() {

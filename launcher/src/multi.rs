@@ -498,7 +498,7 @@ fn supervise_inner(
         // interruption, not failures, once the launcher's own signal has arrived too.
         if dead.iter().any(|(_, st)| {
             use std::os::unix::process::ExitStatusExt;
-            st.signal() == Some(libc_sigint())
+            st.signal() == Some(SIGINT)
         }) {
             let until = Instant::now() + Duration::from_millis(500);
             while !stop.load(Ordering::SeqCst) && Instant::now() < until {
@@ -585,6 +585,4 @@ fn supervise_inner(
 }
 
 /// SIGINT's number (2 on every Unix this runs on; no libc dependency for one constant).
-const fn libc_sigint() -> i32 {
-    2
-}
+const SIGINT: i32 = 2;

@@ -114,6 +114,16 @@ fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
+/// Start the light scenario's run `<dir>/run` and wait until `at` steps are recorded;
+/// returns the scenario's folder, the run folder and the launcher.
+fn start_run(tag: &str, steps: u32, at: usize) -> (PathBuf, PathBuf, Child) {
+    let (file, dir) = light_scenario(tag, steps, false);
+    let out = dir.join("run");
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
+    wait_for_steps(&out, at, &mut child);
+    (file, out, child)
+}
+
 /// Send `signal` (e.g. `-9`, `-STOP`) to one process of the run.
 fn signal(dir: &Path, process: &str, signal: &str) {
     let pid = pids(dir)[process].as_u64().unwrap();
@@ -182,10 +192,7 @@ fn processes_match_in_process_and_removal_takes_effect_works() {
 
 #[test]
 fn sigkill_of_an_agent_is_survived_works() {
-    let (file, dir) = light_scenario("kill", 12, false);
-    let out = dir.join("run");
-    let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 4, &mut child);
+    let (_, out, child) = start_run("kill", 12, 4);
     signal(&out, "agent-3", "-9");
     let status = wait(child, "launcher run with a killed agent");
     assert!(
@@ -207,10 +214,7 @@ fn sigkill_of_an_agent_is_survived_works() {
 
 #[test]
 fn remove_command_on_a_live_run_works() {
-    let (file, dir) = light_scenario("remove", 10, false);
-    let out = dir.join("run");
-    let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 3, &mut child);
+    let (file, out, child) = start_run("remove", 10, 3);
     // An agent the run does not have is refused at once, naming it.
     let bad = launcher(&["remove", "--run", out.to_str().unwrap(), "99"])
         .output()
@@ -285,10 +289,7 @@ fn traffic_table_lists_graph_edges_works() {
 
 #[test]
 fn children_of_a_killed_launcher_exit_works() {
-    let (file, dir) = light_scenario("orphans", 200, false);
-    let out = dir.join("run");
-    let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 2, &mut child);
+    let (_, out, mut child) = start_run("orphans", 200, 2);
     let pids = pids(&out);
     child.kill().unwrap(); // SIGKILL: no chance to clean up
     child.wait().unwrap();
@@ -403,10 +404,7 @@ fn hostile_messages_are_dropped_works() {
 /// pending and the step under way still needs it: a failure like any other, no hang.
 #[test]
 fn kill_during_a_pending_removal_is_survived_works() {
-    let (file, dir) = light_scenario("pending", 12, false);
-    let out = dir.join("run");
-    let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 4, &mut child);
+    let (_, out, child) = start_run("pending", 12, 4);
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "2"])
         .spawn()
         .unwrap();
@@ -425,10 +423,7 @@ fn kill_during_a_pending_removal_is_survived_works() {
 /// for the step timeout.
 #[test]
 fn a_hung_agent_is_killed_and_survived_works() {
-    let (file, dir) = light_scenario("hung", 10, false);
-    let out = dir.join("run");
-    let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 4, &mut child);
+    let (_, out, child) = start_run("hung", 10, 4);
     signal(&out, "agent-3", "-STOP");
     let status = wait(child, "launcher run with a stopped agent");
     assert!(status.success(), "{}", summary(&out));
