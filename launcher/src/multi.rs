@@ -495,7 +495,8 @@ fn supervise_inner(
             }
         }
         // Ctrl-C reaches the whole process group: children dying of SIGINT are the user's
-        // interruption, not failures, once the launcher's own signal has arrived too.
+        // interruption, not failures, once the launcher's own signal has arrived too. The
+        // interruption is handled at the top of the loop (a reaped child keeps its status).
         if dead.iter().any(|(_, st)| {
             use std::os::unix::process::ExitStatusExt;
             st.signal() == Some(SIGINT)
@@ -505,8 +506,7 @@ fn supervise_inner(
                 std::thread::sleep(Duration::from_millis(10));
             }
             if stop.load(Ordering::SeqCst) {
-                l.broadcast(latest, Control::Shutdown, &all)?;
-                bail!("interrupted by the user at step {latest}");
+                continue;
             }
         }
         for (name, status) in dead {
@@ -514,16 +514,9 @@ fn supervise_inner(
             if name == "plant" {
                 // A panic goes to stderr, not to the log: show its end here.
                 let stderr = dir.join("plant.stderr");
-                let tail: Vec<String> = std::fs::read_to_string(&stderr)
-                    .unwrap_or_default()
-                    .lines()
-                    .rev()
-                    .take(5)
-                    .map(str::to_string)
-                    .collect::<Vec<_>>()
-                    .into_iter()
-                    .rev()
-                    .collect();
+                let text = std::fs::read_to_string(&stderr).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
+                let tail = lines[lines.len().saturating_sub(5)..].join("\n");
                 bail!(
                     "the plant exited ({status}) at step {latest}; see {} and {}{}",
                     dir.join("plant.log").display(),
@@ -531,7 +524,7 @@ fn supervise_inner(
                     if tail.is_empty() {
                         String::new()
                     } else {
-                        format!(", which ends:\n{}", tail.join("\n"))
+                        format!(", which ends:\n{tail}")
                     }
                 );
             }

@@ -320,7 +320,7 @@ impl Scenario {
                 ),
             ));
         }
-        count(self.steps.into(), 1, MAX_STEPS, "steps", &bad)?;
+        count(self.steps.into(), MAX_STEPS, "steps", &bad)?;
         positive(self.sampling_time, "sampling_time", &bad)?;
         match &self.model {
             ModelSpec::Satellite {
@@ -328,29 +328,26 @@ impl Scenario {
             } => {
                 positive(*mu, "model.mu", &bad)?;
                 positive(*mass, "model.mass", &bad)?;
-                count((*substeps).into(), 1, MAX_SUBSTEPS, "model.substeps", &bad)?;
+                count((*substeps).into(), MAX_SUBSTEPS, "model.substeps", &bad)?;
             }
         }
         count(
             self.plant.substeps.into(),
-            1,
             MAX_SUBSTEPS,
             "plant.substeps",
             &bad,
         )?;
         let m = &self.mpc;
-        count(m.horizon.into(), 1, MAX_HORIZON, "mpc.horizon", &bad)?;
-        count(m.period.into(), 1, MAX_HORIZON, "mpc.period", &bad)?;
+        count(m.horizon.into(), MAX_HORIZON, "mpc.horizon", &bad)?;
+        count(m.period.into(), MAX_HORIZON, "mpc.period", &bad)?;
         count(
             m.sqp_iterations.into(),
-            1,
             MAX_ITERATIONS,
             "mpc.sqp_iterations",
             &bad,
         )?;
         count(
             m.admm_iterations.into(),
-            1,
             MAX_ITERATIONS,
             "mpc.admm_iterations",
             &bad,
@@ -589,15 +586,10 @@ pub const MAX_ITERATIONS: u64 = 100_000;
 /// Longest timeout, s (about 11.6 days; far longer ones overflow a `Duration`).
 pub const MAX_SECONDS: f64 = 1e6;
 
-fn count<E>(
-    v: u64,
-    lo: u64,
-    hi: u64,
-    field: &str,
-    bad: &impl Fn(&str, String) -> E,
-) -> Result<(), E> {
-    if v < lo {
-        Err(bad(field, format!("must be at least {lo}, got {v}")))
+/// A count from 1 to `hi`.
+fn count<E>(v: u64, hi: u64, field: &str, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+    if v < 1 {
+        Err(bad(field, format!("must be at least 1, got {v}")))
     } else if v > hi {
         Err(bad(field, format!("must be at most {hi}, got {v}")))
     } else {
