@@ -1086,7 +1086,8 @@ impl ActiveSetQp {
             .map(|k| {
                 let (lb, ub) = (data.lb[k], data.ub[k]);
                 let tol = 1e-7 * bound_scale(lb, ub);
-                // μ = −g: positive at an upper bound, negative at a lower one.
+                // The bound multiplier z = −g: positive at an upper bound, negative at a
+                // lower one.
                 let strong = 1e-6 * gmax;
                 if ub.is_finite() && ub - x[k] <= tol && -g[k] > strong {
                     UPPER
