@@ -407,12 +407,17 @@ impl Core {
                     .map_err(|_| Fail::Numerical("KKT refactorization"))?;
             }
             None => {
+                let perm = self.ordering();
                 let kkt = self.kkt.as_mut().expect("load before refactor");
                 kkt.nzval.copy_from_slice(&self.kkt_vals);
                 let signs: Vec<i8> = (0..self.n + self.m)
                     .map(|k| if k < self.n { 1 } else { -1 })
                     .collect();
-                let settings = QDLDLSettingsBuilder::default()
+                let mut settings = QDLDLSettingsBuilder::default();
+                if let Some(perm) = perm {
+                    settings.perm(perm);
+                }
+                let settings = settings
                     .Dsigns(signs)
                     // Below every penalty, so QDLDL never replaces a pivot the penalty set.
                     .regularize_eps(1e-20)
@@ -433,6 +438,58 @@ impl Core {
         self.s = DMatrix::zeros(0, 0);
         self.s_lu = None;
         Ok(())
+    }
+
+    /// Elimination order of the KKT matrix: AMD, except that a cost-free variable that
+    /// appears in a single row (a slack, see [`crate::qp::InequalityRows`]) comes right
+    /// after that row. Its diagonal is zero, so eliminated first (AMD would, at degree 1)
+    /// it is a zero pivot; after its row it is `1/μ`-sized and of the variables' sign.
+    /// `None`: no such variable, QDLDL's own AMD ordering.
+    fn ordering(&self) -> Option<Vec<usize>> {
+        let (n, nk) = (self.n, self.nk());
+        let kkt = self.kkt.as_ref().expect("load before ordering");
+        let mut after: Vec<Vec<usize>> = vec![Vec::new(); nk];
+        let mut deferred = vec![false; nk];
+        for j in 0..n {
+            let cost_free = self.p.col(j).all(|(i, v)| i == j && v == 0.0);
+            let mut rows = self.a.col(j);
+            if let (true, Some((r, _)), None) = (cost_free, rows.next(), rows.next()) {
+                after[n + r].push(j);
+                deferred[j] = true;
+            }
+        }
+        if !deferred.iter().any(|&d| d) {
+            return None;
+        }
+        {
+            // AMD on the pattern without the deferred variables.
+            let kept: Vec<usize> = (0..nk).filter(|&k| !deferred[k]).collect();
+            let mut pos = vec![usize::MAX; nk];
+            for (p, &k) in kept.iter().enumerate() {
+                pos[k] = p;
+            }
+            let mut colptr = vec![0usize];
+            let mut rowval = Vec::new();
+            for &c in &kept {
+                for p in kkt.colptr[c]..kkt.colptr[c + 1] {
+                    let r = kkt.rowval[p];
+                    if pos[r] != usize::MAX {
+                        rowval.push(pos[r]);
+                    }
+                }
+                colptr.push(rowval.len());
+            }
+            let order = amd::order(kept.len(), &colptr, &rowval, &amd::Control::default())
+                .map(|(p, _, _)| p)
+                .unwrap_or_else(|_| (0..kept.len()).collect());
+            let mut perm = Vec::with_capacity(nk);
+            for p in order {
+                let k = kept[p];
+                perm.push(k);
+                perm.extend_from_slice(&after[k]);
+            }
+            Some(perm)
+        }
     }
 
     /// The border column of an item, in KKT coordinates.
@@ -1215,6 +1272,7 @@ impl QpBackend for ActiveSetQp {
             status,
             x,
             y_eq,
+            y_in: Vec::new(),
             iterations: self.core.changes + self.core.outer,
             reference_fallback: false,
         }
@@ -1320,6 +1378,7 @@ impl QpBackend for ActiveSetWithFallback {
                 status: QpStatus::NumericalError,
                 x: vec![0.0; self.data.q.len()],
                 y_eq: vec![0.0; self.data.b_eq.len()],
+                y_in: Vec::new(),
                 iterations: 0,
                 reference_fallback: true,
             };
@@ -1401,6 +1460,7 @@ mod tests {
             ub: (0..n)
                 .map(|k| if k % 7 == 3 { f64::INFINITY } else { 1e-3 })
                 .collect(),
+            ..Default::default()
         }
     }
 
@@ -1461,6 +1521,84 @@ mod tests {
         assert!(
             degenerate >= 5,
             "only {degenerate} of 20 cases are degenerate"
+        );
+    }
+
+    /// `lp_like` plus inequality rows through an interior point, some one-sided, some
+    /// two-sided, so that at the optimum some are active at either side and some not.
+    fn with_rows(seed: u64, n: usize, m: usize, m_in: usize) -> QpData {
+        let mut data = lp_like(seed, n, m);
+        let mut g = Lcg(seed + 77);
+        let mut a = Triplets::new(m_in, n);
+        for r in 0..m_in {
+            for _ in 0..3 {
+                let c = ((g.next() + 1.0) * 0.5 * n as f64) as usize % n;
+                a.push(r, c, g.next());
+            }
+        }
+        // The rows pass through 0 (inside the boxes) with room 2e-4 on either side.
+        data.l_in = (0..m_in)
+            .map(|r| if r % 3 == 0 { f64::NEG_INFINITY } else { -2e-4 })
+            .collect();
+        data.u_in = (0..m_in)
+            .map(|r| if r % 3 == 1 { f64::INFINITY } else { 2e-4 })
+            .collect();
+        data.a_in = a;
+        // Equalities through 0 as well, so that x = 0 is feasible.
+        data.b_eq.iter_mut().for_each(|b| *b = 0.0);
+        data
+    }
+
+    /// Inequality rows through slacks: the active-set backend's answer satisfies the slack
+    /// form's KKT conditions (so the original problem's, with `y_in` the slack rows'
+    /// multipliers) to the same tolerances as without rows, matches Clarabel's objective,
+    /// and activates rows at both sides.
+    #[test]
+    fn inequality_rows_through_slacks_satisfy_kkt_works() {
+        use crate::qp::{slack_form, InequalityRows};
+        let (mut at_lower, mut at_upper, mut inactive) = (0, 0, 0);
+        for seed in 0..12 {
+            let mut data = with_rows(seed, 40, 8, 20);
+            let mut qp = InequalityRows::new(ActiveSetQp::new());
+            qp.setup(&data).unwrap();
+            let mut g = Lcg(seed + 500);
+            for k in 0..6 {
+                let sol = qp.solve();
+                let what = format!("seed {seed} solve {k}");
+                let slack = slack_form(&data);
+                let mut ax = vec![0.0; data.m_in()];
+                for e in 0..data.a_in.v.len() {
+                    ax[data.a_in.i[e]] += data.a_in.v[e] * sol.x[data.a_in.j[e]];
+                }
+                let xs: Vec<f64> = sol.x.iter().chain(&ax).copied().collect();
+                let ys: Vec<f64> = sol.y_eq.iter().chain(&sol.y_in).copied().collect();
+                let full = QpSolution {
+                    x: xs,
+                    y_eq: ys,
+                    ..sol.clone()
+                };
+                check(&slack, &full, &what);
+                for (r, &y) in sol.y_in.iter().enumerate() {
+                    let tol = 1e-12;
+                    if y > 1e-9 {
+                        assert!((ax[r] - data.u_in[r]).abs() <= tol, "{what}: row {r}");
+                        at_upper += 1;
+                    } else if y < -1e-9 {
+                        assert!((ax[r] - data.l_in[r]).abs() <= tol, "{what}: row {r}");
+                        at_lower += 1;
+                    } else {
+                        inactive += 1;
+                    }
+                }
+                for v in data.q.iter_mut() {
+                    *v += 0.05 * g.next();
+                }
+                qp.update_q(&data.q);
+            }
+        }
+        assert!(
+            at_lower > 20 && at_upper > 20 && inactive > 20,
+            "rows at lower {at_lower}, at upper {at_upper}, inactive {inactive}"
         );
     }
 

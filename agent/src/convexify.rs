@@ -40,18 +40,21 @@ pub struct Convexifier {
 
 impl Convexifier {
     /// Apply the rule to `h_cost + h_constraints`; returns the upper triangle of the
-    /// convexified Hessian (pattern: union of both, plus the full diagonal).
+    /// convexified Hessian (pattern: union of both, plus the full diagonal). Without
+    /// `allow_drop` the constraint curvature is always kept (only the shift applies).
     pub fn convexify(
         &mut self,
         n: usize,
         h_cost: &Triplets,
         h_constraints: &Triplets,
         constraints_zero: bool,
+        allow_drop: bool,
     ) -> (Triplets, ConvexifyInfo) {
         let mut h = Triplets::new(n, n);
         h.extend_shifted(h_cost, 0, 0);
         let keep_curvature = !constraints_zero
-            && is_pd_shifted(&union(h_cost, h_constraints, n), -DROP_CURVATURE_BELOW);
+            && (!allow_drop
+                || is_pd_shifted(&union(h_cost, h_constraints, n), -DROP_CURVATURE_BELOW));
         let (lam_min, dropped) = if constraints_zero || !keep_curvature {
             let key = fingerprint(h_cost);
             let lam = match self.cache {
@@ -242,7 +245,7 @@ mod tests {
             } else {
                 base
             };
-            let (h, info) = Convexifier::default().convexify(n, &cost, &cons, false);
+            let (h, info) = Convexifier::default().convexify(n, &cost, &cons, false, true);
             assert_eq!(info.dropped_curvature, drop);
             assert!((dense(&h) - expected).abs().max() < 1e-9);
         }

@@ -3,13 +3,15 @@
 //! Variables are one flat vector `z` (internal units). Equality constraints come in two
 //! kinds: sampled-dynamics blocks `z[x_out] − F(x_in, z[u]) − offset = 0` (`x_in` is a
 //! variable block or a fixed measurement) and sparse linear rows. Inequalities are bounds
-//! on `z`. The objective is a sum of [`ObjectiveTerm`]s, each tagged with the cost part it
+//! on `z` and smooth rows `lo ≤ f(z_S) ≤ hi` over a few variables `S` (pathway walls,
+//! collision avoidance). The objective is a sum of [`ObjectiveTerm`]s, each tagged with the cost part it
 //! belongs to so runs can report tracking, cooperation and change costs separately.
 
 use crate::sparse::Triplets;
 use dyncoop_dynamics::{Dynamics, Sampled};
 use nalgebra::SVector;
 use num_dual::{Dual64, HyperDual64};
+use std::sync::Arc;
 
 /// Which part of the paper's objective a term belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
@@ -125,6 +127,86 @@ pub struct LinRow {
     pub rhs: f64,
 }
 
+/// A smooth scalar function of a row's variables, evaluated in hyper-dual numbers so that
+/// one evaluation per pair of arguments gives its exact first and second derivatives.
+pub type RowFn = Arc<dyn Fn(&[HyperDual64]) -> HyperDual64 + Send + Sync>;
+
+/// `lo ≤ f(z[vars]) ≤ hi` (either side may be infinite).
+#[derive(Clone)]
+pub struct IneqRow {
+    /// The variables `f` takes, in its argument order.
+    pub vars: Vec<usize>,
+    /// The function.
+    pub f: RowFn,
+    /// Lower side.
+    pub lo: f64,
+    /// Upper side.
+    pub hi: f64,
+}
+
+impl std::fmt::Debug for IneqRow {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IneqRow")
+            .field("vars", &self.vars)
+            .field("lo", &self.lo)
+            .field("hi", &self.hi)
+            .finish_non_exhaustive()
+    }
+}
+
+impl IneqRow {
+    /// `f` at `z`.
+    pub fn value(&self, z: &[f64]) -> f64 {
+        let args: Vec<HyperDual64> = self
+            .vars
+            .iter()
+            .map(|&i| HyperDual64::from_re(z[i]))
+            .collect();
+        (self.f)(&args).re
+    }
+
+    /// Value, gradient (per argument) and the upper triangle of the Hessian (pairs
+    /// `a ≤ b` in row-major order).
+    fn derivatives(&self, z: &[f64], want_hessian: bool) -> (f64, Vec<f64>, Vec<f64>) {
+        let k = self.vars.len();
+        let seeded = |a: usize, b: usize| -> HyperDual64 {
+            let args: Vec<HyperDual64> = (0..k)
+                .map(|c| {
+                    HyperDual64::new(
+                        z[self.vars[c]],
+                        if c == a { 1.0 } else { 0.0 },
+                        if c == b { 1.0 } else { 0.0 },
+                        0.0,
+                    )
+                })
+                .collect();
+            (self.f)(&args)
+        };
+        let mut value = 0.0;
+        let mut grad = vec![0.0; k];
+        let mut hess = Vec::with_capacity(k * (k + 1) / 2);
+        for a in 0..k {
+            for b in a..k {
+                if !want_hessian && b > a {
+                    continue;
+                }
+                let d = seeded(a, b);
+                value = d.re;
+                if a == b {
+                    grad[a] = d.eps1;
+                }
+                if want_hessian {
+                    hess.push(d.eps1eps2);
+                }
+            }
+        }
+        if k == 0 {
+            value = (self.f)(&[]).re;
+        }
+        (value, grad, hess)
+    }
+}
+
 /// One agent's local NLP.
 pub struct Nlp<M, const NX: usize, const NU: usize> {
     /// Number of variables.
@@ -135,6 +217,8 @@ pub struct Nlp<M, const NX: usize, const NU: usize> {
     pub dyn_blocks: Vec<DynBlock<NX>>,
     /// Linear equality rows (after the dynamics rows).
     pub lin_rows: Vec<LinRow>,
+    /// Smooth inequality rows.
+    pub ineq_rows: Vec<IneqRow>,
     /// Variable lower bounds.
     pub lb: Vec<f64>,
     /// Variable upper bounds.
@@ -150,11 +234,16 @@ pub struct Linearization {
     pub c: Vec<f64>,
     /// Jacobian `∂c/∂z`.
     pub jac: Triplets,
+    /// Inequality row values `g(z)`.
+    pub g: Vec<f64>,
+    /// Their Jacobian `∂g/∂z`.
+    pub jac_in: Triplets,
     /// Objective gradient.
     pub grad: Vec<f64>,
     /// Objective Hessian (upper triangle); constant for quadratic objectives.
     pub h_cost: Triplets,
-    /// `Σ_r λ_r ∇² c_r(z)` (upper triangle): curvature of the constraints.
+    /// `Σ_r λ_r ∇² c_r(z) + Σ_r ν_r ∇² g_r(z)` (upper triangle): curvature of the
+    /// constraints.
     pub h_constraints: Triplets,
     /// Whether all multipliers were zero (then `h_constraints` is zero).
     pub multipliers_zero: bool,
@@ -188,41 +277,20 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
         out
     }
 
-    /// Equality residuals at `z`.
-    pub fn residuals(&self, z: &[f64]) -> Vec<f64> {
-        let mut c = Vec::with_capacity(self.m_eq());
-        for b in &self.dyn_blocks {
-            let (x, u) = self.block_input(b, z);
-            let next = self.model.step(&x, &u);
-            for k in 0..NX {
-                c.push(z[b.x_out + k] - next[k] - b.offset[k]);
-            }
-        }
-        for r in &self.lin_rows {
-            c.push(r.coeffs.iter().map(|&(i, a)| a * z[i]).sum::<f64>() - r.rhs);
-        }
-        c
+    /// Number of inequality rows.
+    pub fn m_in(&self) -> usize {
+        self.ineq_rows.len()
     }
 
-    /// Largest absolute equality residual and bound violation at `z`.
-    pub fn infeasibility(&self, z: &[f64]) -> (f64, f64) {
-        let eq = self.residuals(z).iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let mut bound = 0.0f64;
-        for k in 0..self.n {
-            bound = bound.max(self.lb[k] - z[k]).max(z[k] - self.ub[k]);
-        }
-        (eq, bound)
-    }
-
-    /// Linearize at `z` with equality multipliers `lambda` (convention: Lagrangian
-    /// `f + λᵀc`, which is Clarabel's sign for equality duals).
-    pub fn linearize(&self, z: &[f64], lambda: &[f64]) -> Linearization {
+    /// Linearize at `z` with equality multipliers `lambda` and inequality multipliers `nu`
+    /// (convention: Lagrangian `f + λᵀc + νᵀg`, the QP backends' sign).
+    pub fn linearize(&self, z: &[f64], lambda: &[f64], nu: &[f64]) -> Linearization {
         let n = self.n;
         let m = self.m_eq();
         let mut c = Vec::with_capacity(m);
         let mut jac = Triplets::new(m, n);
         let mut h_constraints = Triplets::new(n, n);
-        let multipliers_zero = lambda.iter().all(|&l| l == 0.0);
+        let multipliers_zero = lambda.iter().chain(nu).all(|&l| l == 0.0);
         let nz = NX + NU;
         for (bi, b) in self.dyn_blocks.iter().enumerate() {
             let (x, u) = self.block_input(b, z);
@@ -272,6 +340,22 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
                 jac.push(row0 + r, i, a);
             }
         }
+        let mut g = Vec::with_capacity(self.m_in());
+        let mut jac_in = Triplets::new(self.m_in(), n);
+        for (r, row) in self.ineq_rows.iter().enumerate() {
+            let (value, grad, hess) = row.derivatives(z, !multipliers_zero);
+            g.push(value);
+            for (&i, &d) in row.vars.iter().zip(&grad) {
+                jac_in.push(r, i, d);
+            }
+            let mut h = hess.iter();
+            for a in 0..row.vars.len() {
+                for b in a..row.vars.len() {
+                    let v = h.next().map_or(0.0, |d| nu[r] * d);
+                    h_constraints.push_sym_upper(row.vars[a], row.vars[b], v);
+                }
+            }
+        }
         let mut grad = vec![0.0; n];
         let mut h_cost = Triplets::new(n, n);
         for t in &self.terms {
@@ -281,6 +365,8 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
         Linearization {
             c,
             jac,
+            g,
+            jac_in,
             grad,
             h_cost,
             h_constraints,

@@ -7,7 +7,7 @@
 use crate::convexify::Convexifier;
 use crate::nlp::Nlp;
 use crate::problem::Layout;
-use crate::qp::{ClarabelQp, QpBackend, QpData, QpStatus};
+use crate::qp::{ClarabelQp, InequalityRows, QpBackend, QpData, QpStatus};
 use crate::sparse::Triplets;
 use dyncoop_dynamics::Dynamics;
 use dyncoop_protocol::AgentId;
@@ -25,15 +25,21 @@ pub struct OracleAgent<'a, M, const NX: usize, const NU: usize> {
     pub w: Vec<f64>,
     /// Its equality multipliers.
     pub lambda: Vec<f64>,
+    /// Its inequality multipliers.
+    pub nu: Vec<f64>,
     /// Its convexifier.
     pub convexifier: Convexifier,
 }
 
-/// Run `iterations` SQP iterations of the stacked problem; updates every agent's `w` and
-/// `lambda`. Returns the QP status of each iteration.
+/// Run `iterations` SQP iterations of the stacked problem; updates every agent's `w`,
+/// `lambda` and `nu`. Returns the QP status of each iteration.
+///
+/// `allow_drop`: whether the agents' Hessian rule may drop the constraint curvature
+/// ([`crate::problem::MpcSpec::drop_curvature`]).
 pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     agents: &mut [OracleAgent<'_, M, NX, NU>],
     iterations: usize,
+    allow_drop: bool,
 ) -> Vec<QpStatus> {
     // Global index of every local index: own variables get their own range, copies map to
     // the owner's output block.
@@ -55,6 +61,10 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                     .expect("copy of an agent in the stack");
                 let start = offset[&j] + owner.layout.yt();
                 m.extend((0..a.layout.y_len()).map(|k| start + k));
+                if a.layout.share_states {
+                    let start = offset[&j] + owner.layout.x(1);
+                    m.extend((0..a.layout.horizon * a.layout.nx).map(|k| start + k));
+                }
             }
             m
         })
@@ -67,15 +77,19 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         let mut b_eq = Vec::new();
         let mut lb = vec![f64::NEG_INFINITY; n];
         let mut ub = vec![f64::INFINITY; n];
+        let mut a_in = Triplets::new(0, n);
+        let (mut l_in, mut u_in) = (Vec::new(), Vec::new());
         let mut row_start = Vec::with_capacity(agents.len());
+        let mut in_start = Vec::with_capacity(agents.len());
         for (ai, a) in agents.iter_mut().enumerate() {
             let map = &maps[ai];
-            let lin = a.nlp.linearize(&a.w, &a.lambda);
+            let lin = a.nlp.linearize(&a.w, &a.lambda, &a.nu);
             let (h, _) = a.convexifier.convexify(
                 a.nlp.n,
                 &lin.h_cost,
                 &lin.h_constraints,
                 lin.multipliers_zero,
+                allow_drop,
             );
             for k in 0..h.v.len() {
                 p.push_sym_upper(map[h.i[k]], map[h.j[k]], h.v[k]);
@@ -89,6 +103,15 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                 a_eq.push_unchecked(r0 + lin.jac.i[k], map[lin.jac.j[k]], lin.jac.v[k]);
             }
             b_eq.extend(lin.c.iter().map(|c| -c));
+            let r0 = l_in.len();
+            in_start.push(r0);
+            for k in 0..lin.jac_in.v.len() {
+                a_in.push_unchecked(r0 + lin.jac_in.i[k], map[lin.jac_in.j[k]], lin.jac_in.v[k]);
+            }
+            for (row, g) in a.nlp.ineq_rows.iter().zip(&lin.g) {
+                l_in.push(row.lo - g);
+                u_in.push(row.hi - g);
+            }
             let own = a.layout.yt() + a.layout.y_len();
             for i in 0..own {
                 lb[map[i]] = a.nlp.lb[i] - a.w[i];
@@ -96,7 +119,8 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             }
         }
         a_eq.rows = b_eq.len();
-        let mut qp = ClarabelQp::default();
+        a_in.rows = l_in.len();
+        let mut qp = InequalityRows::new(ClarabelQp::default());
         let data = QpData {
             p_upper: p,
             q,
@@ -104,6 +128,9 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             b_eq,
             lb,
             ub,
+            a_in,
+            l_in,
+            u_in,
         };
         qp.setup(&data).expect("stacked QP data is consistent");
         let sol = qp.solve();
@@ -115,6 +142,9 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             let r0 = row_start[ai];
             let m = a.lambda.len();
             a.lambda.copy_from_slice(&sol.y_eq[r0..r0 + m]);
+            let r0 = in_start[ai];
+            let m = a.nu.len();
+            a.nu.copy_from_slice(&sol.y_in[r0..r0 + m]);
         }
     }
     statuses

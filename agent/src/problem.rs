@@ -1,14 +1,19 @@
 //! Assembly of agent i's local problem at time t (DESIGN.md, "The local problem").
 //!
 //! Variable layout (the authors' order): `u(0..N−1) | x(1..N) | u_T(0..T−1) | x_T(0..T−1) |
-//! y_T(0..T−1) | ŷ_j(0..T−1) for each neighbour j in ascending id`. `x(0)` is the
+//! y_T(0..T−1) | copies`, with one copy block per neighbour j in ascending id: `ŷ_j(0..T−1)`,
+//! and where the kind's coupling constraints need them, `x̂_j(1..N)`. `x(0)` is the
 //! measurement, not a variable. The output is a selection of state components, so
 //! `y_T(τ) = x_T(τ)[outputs]` is a linear equality.
+//!
+//! The shared variables are blocks (owner, kind, range): an agent's own `y_T` (and `x(1..N)`
+//! where shared) and its copies of its neighbours' ones. Messages carry an owner's blocks
+//! concatenated in [`Layout::shared_kinds`] order.
 //!
 //! Quantities that grow by a fixed amount per period (the satellites' angle θ, by 2π) carry
 //! that amount, `period_offset`, in periodicity, terminal equality, stage cost and shifts.
 
-use crate::nlp::{CostPart, DynBlock, LinRow, Nlp, ObjectiveTerm, Quadratic, StateSource};
+use crate::nlp::{CostPart, DynBlock, IneqRow, LinRow, Nlp, ObjectiveTerm, Quadratic, StateSource};
 use crate::sparse::Triplets;
 use dyncoop_dynamics::{Dynamics, Sampled};
 use dyncoop_protocol::AgentId;
@@ -47,6 +52,12 @@ pub struct MpcSpec<const NX: usize, const NU: usize> {
     pub period_offset: [f64; NX],
     /// State components that form the cooperation output.
     pub outputs: Vec<usize>,
+    /// Whether neighbours copy the predicted states `x(1..N)` (coupling constraints on
+    /// them), besides the cooperation output.
+    pub share_states: bool,
+    /// Whether the authors' Hessian rule applies: drop the constraint curvature when
+    /// `λ_min(∇²L) < −1` (satellites, quadrotors; not the double integrator).
+    pub drop_curvature: bool,
 }
 
 impl<const NX: usize, const NU: usize> MpcSpec<NX, NU> {
@@ -75,10 +86,21 @@ pub struct Layout {
     pub nu: usize,
     /// Outputs per step.
     pub p: usize,
-    /// Neighbours whose outputs are copied, ascending, with the first index of the copy.
+    /// Neighbours whose blocks are copied, ascending, with the first index of the copy.
     pub copies: Vec<(AgentId, usize)>,
+    /// Whether the predicted states are shared (after the output in each copy).
+    pub share_states: bool,
     /// Total number of variables.
     pub n: usize,
+}
+
+/// What a shared block holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BlockKind {
+    /// The cooperation output `y_T(0..T−1)`.
+    Output,
+    /// The predicted states `x(1..N)`.
+    States,
 }
 
 impl Layout {
@@ -90,15 +112,17 @@ impl Layout {
         nu: usize,
         p: usize,
         neighbours: &[AgentId],
+        share_states: bool,
     ) -> Self {
         let mut nb = neighbours.to_vec();
         nb.sort_unstable();
         nb.dedup();
         let own_end = horizon * (nu + nx) + period * (nu + nx + p);
+        let copy_len = period * p + if share_states { horizon * nx } else { 0 };
         let copies = nb
             .iter()
             .enumerate()
-            .map(|(k, &j)| (j, own_end + k * period * p))
+            .map(|(k, &j)| (j, own_end + k * copy_len))
             .collect();
         Self {
             horizon,
@@ -106,9 +130,49 @@ impl Layout {
             nx,
             nu,
             p,
-            n: own_end + nb.len() * period * p,
+            n: own_end + nb.len() * copy_len,
             copies,
+            share_states,
         }
+    }
+
+    /// The shared block kinds, in message order.
+    pub fn shared_kinds(&self) -> &'static [BlockKind] {
+        if self.share_states {
+            &[BlockKind::Output, BlockKind::States]
+        } else {
+            &[BlockKind::Output]
+        }
+    }
+
+    /// The agent's own shared blocks, in message order.
+    pub fn own_shared(&self) -> Vec<std::ops::Range<usize>> {
+        self.shared_kinds()
+            .iter()
+            .map(|k| match k {
+                BlockKind::Output => self.yt()..self.yt() + self.y_len(),
+                BlockKind::States => self.x(1)..self.x(1) + self.horizon * self.nx,
+            })
+            .collect()
+    }
+
+    /// Length of one neighbour's copy (all its shared blocks).
+    pub fn copy_len(&self) -> usize {
+        self.y_len()
+            + if self.share_states {
+                self.horizon * self.nx
+            } else {
+                0
+            }
+    }
+
+    /// First index of the copy of neighbour `j`'s predicted state `x̂_j(k)`, `k ∈ 1..=N`.
+    pub fn copy_state(&self, j: AgentId, k: usize) -> Option<usize> {
+        debug_assert!(k >= 1 && k <= self.horizon);
+        self.share_states
+            .then(|| self.copy(j))
+            .flatten()
+            .map(|s| s + self.y_len() + (k - 1) * self.nx)
     }
     /// First index of `u(k)`, `k ∈ 0..N`.
     pub fn u(&self, k: usize) -> usize {
@@ -145,10 +209,16 @@ impl Layout {
     }
 }
 
-/// A cooperation objective `W_i(y_T,i, y_T,N_i)` over the own outputs and the copies.
+/// A scenario kind's cooperation task: the objective `W_i(y_T,i, y_T,N_i)` over the own
+/// outputs and the copies, and the constraints that are not common MPC structure
+/// (reference constraints, obstacles, coupling constraints with the neighbours' copies).
 pub trait CooperationObjective: Send + Sync {
     /// The objective as a term over agent `me`'s variables laid out by `layout`.
     fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm>;
+    /// Smooth inequality rows of agent `me`'s problem.
+    fn constraints(&self, _me: AgentId, _layout: &Layout) -> Vec<IneqRow> {
+        Vec::new()
+    }
 }
 
 /// The constellation objective: `W_i = w·|N_i| Σ_{j∈N_i} Σ_τ Δθ_ij(τ)²` with
@@ -336,6 +406,7 @@ where
         model,
         dyn_blocks,
         lin_rows,
+        ineq_rows: coop.constraints(me, layout),
         lb,
         ub,
         terms,

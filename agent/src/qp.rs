@@ -1,10 +1,13 @@
 //! Convex QP backends for the inner (ADMM) subproblems.
 //!
 //! The problem is
-//! `min ½ xᵀPx + qᵀx  s.t.  A_eq x = b_eq,  lb ≤ x ≤ ub`
+//! `min ½ xᵀPx + qᵀx  s.t.  A_eq x = b_eq,  l_in ≤ A_in x ≤ u_in,  lb ≤ x ≤ ub`
 //! with `P` given by its upper triangle. Inside ADMM only `q` changes, so a backend is
 //! [`setup`](QpBackend::setup) once per outer iteration and then
 //! [`update_q`](QpBackend::update_q)'d: the matrices are never rebuilt in the inner loop.
+//!
+//! The backends themselves take equality rows and bounds only; [`InequalityRows`] gives
+//! any of them general inequality rows through slack variables.
 
 use crate::sparse::Triplets;
 use clarabel::algebra::CscMatrix;
@@ -27,6 +30,22 @@ pub struct QpData {
     pub lb: Vec<f64>,
     /// Upper bounds, length `n` (`+inf` for none).
     pub ub: Vec<f64>,
+    /// General inequality rows `l_in ≤ A_in x ≤ u_in`, `m_in × n` (none: `0 × 0`).
+    #[serde(default)]
+    pub a_in: Triplets,
+    /// Lower sides of the inequality rows, length `m_in` (`-inf` for none).
+    #[serde(default)]
+    pub l_in: Vec<f64>,
+    /// Upper sides of the inequality rows, length `m_in` (`+inf` for none).
+    #[serde(default)]
+    pub u_in: Vec<f64>,
+}
+
+impl QpData {
+    /// Number of general inequality rows.
+    pub fn m_in(&self) -> usize {
+        self.l_in.len()
+    }
 }
 
 /// How a QP solve ended. Non-convergence is a status, not an error.
@@ -61,6 +80,9 @@ pub struct QpSolution {
     /// Multipliers of the equality rows, in the convention `Px + q + A_eqᵀ y = 0` (plus
     /// bound terms), i.e. for the Lagrangian `f + yᵀ(A_eq x − b_eq)`.
     pub y_eq: Vec<f64>,
+    /// Multipliers of the inequality rows in the same convention (`Px + q + A_eqᵀy_eq +
+    /// A_inᵀy_in + z = 0`): `≥ 0` where a row is at its upper side, `≤ 0` at its lower side.
+    pub y_in: Vec<f64>,
     /// Backend iterations (interior-point iterations, or active-set changes).
     pub iterations: u32,
     /// The fast backend failed and the reference (Clarabel) produced this solution.
@@ -82,8 +104,9 @@ pub trait QpBackend: Send {
     }
     /// Start the next solve from this working set (same variable order as the data).
     fn set_active_set(&mut self, _status: Vec<i8>) {}
-    /// Equality multipliers to start the next setup's first solve from, for backends
-    /// that warm-start from them (same row order as the data).
+    /// Multipliers to start the next setup's first solve from, for backends that
+    /// warm-start from them: the equality rows', then the inequality rows' (same order as
+    /// the data).
     fn set_multipliers(&mut self, _y: &[f64]) {}
 }
 
@@ -104,6 +127,21 @@ pub(crate) fn validate(data: &QpData) -> Result<(), QpSetupError> {
     }
     if data.a_eq.rows != m_eq || data.a_eq.cols != n || data.lb.len() != n || data.ub.len() != n {
         return Err(QpSetupError("constraint dimensions do not match".into()));
+    }
+    let m_in = data.m_in();
+    if data.u_in.len() != m_in
+        || (m_in > 0 || data.a_in.rows > 0) && (data.a_in.rows != m_in || data.a_in.cols != n)
+    {
+        return Err(QpSetupError(
+            "inequality row dimensions do not match".into(),
+        ));
+    }
+    if data.a_in.v.iter().any(|v| !v.is_finite())
+        || data.l_in.iter().chain(&data.u_in).any(|v| v.is_nan())
+    {
+        return Err(QpSetupError(
+            "non-finite entry in the inequality rows".into(),
+        ));
     }
     if data
         .q
@@ -327,6 +365,7 @@ impl Presolved {
             status: QpStatus::Infeasible,
             x: self.x_fixed.clone(),
             y_eq: vec![0.0; self.m_eq],
+            y_in: Vec::new(),
             iterations: 0,
             reference_fallback: false,
         }
@@ -486,9 +525,113 @@ impl QpBackend for ClarabelQp {
             status,
             x,
             y_eq,
+            y_in: Vec::new(),
             iterations: s.iterations,
             reference_fallback: false,
         }
+    }
+}
+
+/// General inequality rows for a backend that takes equalities and bounds only.
+///
+/// `l ≤ A_in x ≤ u` becomes `A_in x − s = 0` with a slack `s` bounded by `[l, u]`, which
+/// keeps the inner backend's structure: an active row is a slack at its bound, an inactive
+/// one a free slack, whose row then carries a zero multiplier. The slacks have no cost; the
+/// active-set backend orders each one right after its row, so that the zero diagonal is
+/// never a pivot. Their multipliers are the equality multipliers of the slack rows. Without
+/// rows the data goes through unchanged.
+pub struct InequalityRows<B> {
+    inner: B,
+    n: usize,
+    m_eq: usize,
+    m_in: usize,
+    q: Vec<f64>,
+}
+
+impl<B: QpBackend> InequalityRows<B> {
+    /// Wrap `inner`.
+    pub fn new(inner: B) -> Self {
+        Self {
+            inner,
+            n: 0,
+            m_eq: 0,
+            m_in: 0,
+            q: Vec::new(),
+        }
+    }
+}
+
+/// The slack form of `data` (see [`InequalityRows`]).
+pub fn slack_form(data: &QpData) -> QpData {
+    let (n, m_eq, m_in) = (data.q.len(), data.b_eq.len(), data.m_in());
+    let mut p = data.p_upper.clone();
+    p.rows = n + m_in;
+    p.cols = n + m_in;
+    for r in 0..m_in {
+        // Explicit zeros: the pattern must hold the diagonal a fixed slack's identity row uses.
+        p.push(n + r, n + r, 0.0);
+    }
+    let mut a = data.a_eq.clone();
+    a.rows = m_eq + m_in;
+    a.cols = n + m_in;
+    for k in 0..data.a_in.v.len() {
+        a.push(m_eq + data.a_in.i[k], data.a_in.j[k], data.a_in.v[k]);
+    }
+    for r in 0..m_in {
+        a.push(m_eq + r, n + r, -1.0);
+    }
+    let mut q = data.q.clone();
+    q.resize(n + m_in, 0.0);
+    let mut b = data.b_eq.clone();
+    b.resize(m_eq + m_in, 0.0);
+    QpData {
+        p_upper: p,
+        q,
+        a_eq: a,
+        b_eq: b,
+        lb: data.lb.iter().chain(&data.l_in).copied().collect(),
+        ub: data.ub.iter().chain(&data.u_in).copied().collect(),
+        ..Default::default()
+    }
+}
+
+impl<B: QpBackend> QpBackend for InequalityRows<B> {
+    fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
+        validate(data)?;
+        (self.n, self.m_eq, self.m_in) = (data.q.len(), data.b_eq.len(), data.m_in());
+        if self.m_in == 0 {
+            return self.inner.setup(data);
+        }
+        let slack = slack_form(data);
+        self.q.clone_from(&slack.q);
+        self.inner.setup(&slack)
+    }
+    fn update_q(&mut self, q: &[f64]) {
+        if self.m_in == 0 {
+            return self.inner.update_q(q);
+        }
+        self.q[..self.n].copy_from_slice(q);
+        self.inner.update_q(&self.q);
+    }
+    fn solve(&mut self) -> QpSolution {
+        let mut sol = self.inner.solve();
+        if self.m_in > 0 {
+            sol.x.truncate(self.n);
+            sol.y_in = sol.y_eq.split_off(self.m_eq.min(sol.y_eq.len()));
+        }
+        sol.y_in.resize(self.m_in, 0.0);
+        sol
+    }
+    /// The working set of the variables, then of the slacks (the rows' statuses).
+    fn active_set(&self) -> Option<Vec<i8>> {
+        self.inner.active_set()
+    }
+    fn set_active_set(&mut self, status: Vec<i8>) {
+        self.inner.set_active_set(status)
+    }
+    /// `y` holds the equality multipliers, then the inequality rows'.
+    fn set_multipliers(&mut self, y: &[f64]) {
+        self.inner.set_multipliers(y)
     }
 }
 
@@ -633,6 +776,7 @@ mod tests {
             b_eq: vec![1.0],
             lb: vec![-0.2; 3],
             ub: vec![0.6, 0.6, f64::INFINITY],
+            ..Default::default()
         }
     }
 
@@ -693,6 +837,7 @@ mod tests {
             b_eq: vec![2.0],
             lb: vec![f64::NEG_INFINITY; 2],
             ub: vec![f64::INFINITY; 2],
+            ..Default::default()
         };
         let mut s = ClarabelQp::default();
         s.setup(&data).unwrap();

@@ -101,6 +101,8 @@ impl SatelliteSetup {
             ut_ub: [0.0; 2],
             period_offset: [0.0, 2.0 * PI, 0.0, 0.0],
             outputs: vec![1],
+            share_states: false,
+            drop_curvature: true,
         };
         Self {
             model,

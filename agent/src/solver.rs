@@ -15,7 +15,7 @@ use crate::problem::{
     build_nlp, shift_output, shift_status, warm_start_initial, warm_start_shifted,
     CooperationObjective, Layout, MpcSpec,
 };
-use crate::qp::{ClarabelQp, QpBackend, QpData};
+use crate::qp::{ClarabelQp, InequalityRows, QpBackend, QpData};
 use crate::transport::{Transport, TransportError};
 use dyncoop_dynamics::{Dynamics, Sampled};
 use dyncoop_protocol::scenario::QpBackendKind;
@@ -76,6 +76,7 @@ pub struct StepReport {
 pub struct SolverState {
     prev: Option<Vec<f64>>,
     lambda: Vec<f64>,
+    nu: Vec<f64>,
     gamma: Vec<f64>,
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
@@ -113,7 +114,9 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     /// Holder sets of every owner's outputs in the current topology (owner included).
     holders: BTreeMap<AgentId, BTreeSet<AgentId>>,
     prev: Option<Vec<f64>>,
+    /// Multipliers of the equality rows and of the inequality rows (the local QP's last).
     lambda: Vec<f64>,
+    nu: Vec<f64>,
     gamma: Vec<f64>,
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
@@ -136,9 +139,10 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         topology: &[(AgentId, Vec<AgentId>)],
     ) -> Self {
         let neighbours = neighbours_of(id, topology);
-        let layout = Layout::new(spec.horizon, spec.period, NX, NU, spec.p(), &neighbours);
+        let layout = layout_for(&spec, &neighbours);
         let n = layout.n;
         let m_eq = NX * (spec.horizon + spec.period) + spec.period * spec.p() + NX;
+        let m_in = coop.constraints(id, &layout).len();
         Self {
             id,
             run,
@@ -151,13 +155,16 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             holders: holders_of(topology),
             prev: None,
             lambda: vec![0.0; m_eq],
+            nu: vec![0.0; m_in],
             gamma: vec![0.0; n],
             y_pr: None,
             omit_change_once: false,
             convexifier: Convexifier::default(),
             qp: match settings.backend {
-                QpBackendKind::ActiveSet => Box::new(ActiveSetWithFallback::new()),
-                QpBackendKind::Clarabel => Box::new(ClarabelQp::default()),
+                QpBackendKind::ActiveSet => {
+                    Box::new(InequalityRows::new(ActiveSetWithFallback::new()))
+                }
+                QpBackendKind::Clarabel => Box::new(InequalityRows::new(ClarabelQp::default())),
             },
         }
     }
@@ -167,6 +174,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         SolverState {
             prev: self.prev.clone(),
             lambda: self.lambda.clone(),
+            nu: self.nu.clone(),
             gamma: self.gamma.clone(),
             y_pr: self.y_pr.clone(),
             omit_change_once: self.omit_change_once,
@@ -178,6 +186,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     pub fn restore(&mut self, s: SolverState) {
         self.prev = s.prev;
         self.lambda = s.lambda;
+        self.nu = s.nu;
         self.gamma = s.gamma;
         self.y_pr = s.y_pr;
         self.omit_change_once = s.omit_change_once;
@@ -229,18 +238,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     pub fn set_topology(&mut self, epoch: u32, topology: &[(AgentId, Vec<AgentId>)]) {
         let new_holders = holders_of(topology);
         let neighbours = neighbours_of(self.id, topology);
-        let layout = Layout::new(
-            self.spec.horizon,
-            self.spec.period,
-            NX,
-            NU,
-            self.spec.p(),
-            &neighbours,
-        );
+        let layout = layout_for(&self.spec, &neighbours);
         // The agent's own variables (everything up to the end of its output block) keep
         // their place; only the neighbour copies after them are re-laid out.
         let (yt, ylen) = (self.layout.yt(), layout.y_len());
         let own_end = yt + ylen;
+        let ylen = layout.copy_len();
         let mut gamma = vec![0.0; layout.n];
         let mut prev = self.prev.as_ref().map(|_| vec![0.0; layout.n]);
         gamma[..own_end].copy_from_slice(&self.gamma[..own_end]);
@@ -248,7 +251,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             p[..own_end].copy_from_slice(&old[..own_end]);
         }
         if self.holders.get(&self.id) != new_holders.get(&self.id) {
-            gamma[yt..own_end].iter_mut().for_each(|g| *g = 0.0);
+            for r in layout.own_shared() {
+                gamma[r].iter_mut().for_each(|g| *g = 0.0);
+            }
         }
         for &(j, start) in &layout.copies {
             if let Some(old_start) = self.layout.copy(j) {
@@ -267,6 +272,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             st[..own_end].copy_from_slice(&old[..own_end]);
             self.qp.set_active_set(st);
         }
+        // Coupling rows come and go with the neighbours: their multipliers start again.
+        self.nu = vec![0.0; self.coop.constraints(self.id, &layout).len()];
         self.layout = layout;
         self.gamma = gamma;
         self.prev = prev;
@@ -332,43 +339,11 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     ) -> Result<StepReport, TransportError> {
         let started = Instant::now();
         let lay = self.layout.clone();
-        let (n, ylen, yt) = (lay.n, lay.y_len(), lay.yt());
-        let neighbours = lay.neighbours();
+        let n = lay.n;
         let mut w = self.candidate(x0);
         let mut wait = 0.0;
-
-        // Plans: every neighbour's copy of my output starts at my candidate output.
-        let plan = Message {
-            header: self.header(t, 0, 0),
-            payload: Payload::Plan(Plan {
-                cooperation_output: w[yt..yt + ylen].to_vec(),
-                predicted_states: w[lay.x(1)..lay.x(lay.horizon) + NX].to_vec(),
-            }),
-        };
-        for &j in &neighbours {
-            tr.send(j, &plan)?;
-        }
-        for &(j, start) in &lay.copies {
-            let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Plan, t, 0, 0)))?;
-            let Payload::Plan(p) = m.payload else {
-                unreachable!("key matched a plan")
-            };
-            check_len(j, "plan", p.cooperation_output.len(), ylen)?;
-            w[start..start + ylen].copy_from_slice(&p.cooperation_output);
-        }
-
-        // The working set moves with the warm start: one stage earlier. It is always set
-        // (also to nothing), so the backend starts the step from this working set alone and
-        // a step solved again after a rollback takes the same path.
-        if self.prev.is_some() {
-            let st = self
-                .qp
-                .active_set()
-                .filter(|a| a.len() == n)
-                .map(|st| shift_status(&self.spec, &lay, &st))
-                .unwrap_or_default();
-            self.qp.set_active_set(st);
-        }
+        self.exchange_plans(t, &lay, &mut w, tr, &mut wait)?;
+        self.shift_working_set(&lay);
         let nlp = self.nlp(x0);
         let candidate = w.clone();
         let mut w_local = w.clone();
@@ -390,20 +365,27 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             linearize_time: 0.0,
         };
         let rho = self.settings.rho;
-        let holders_me: Vec<AgentId> = self
-            .holders
-            .get(&self.id)
-            .map(|s| s.iter().copied().collect())
-            .unwrap_or_else(|| vec![self.id]);
         let mut q = vec![0.0; n];
+        let mut y_guess = Vec::with_capacity(self.lambda.len() + self.nu.len());
         for l in 0..self.settings.sqp_iterations {
             let (data, info) = timed(&mut report.linearize_time, || {
-                outer_qp(&nlp, &w, &self.lambda, &mut self.convexifier, rho)
+                outer_qp(
+                    &nlp,
+                    &w,
+                    &self.lambda,
+                    &self.nu,
+                    &mut self.convexifier,
+                    rho,
+                    self.spec.drop_curvature,
+                )
             });
             report.dropped_curvature += info.dropped_curvature as u32;
             let grad = data.q.clone();
             let qp = &mut self.qp;
-            qp.set_multipliers(&self.lambda);
+            y_guess.clear();
+            y_guess.extend_from_slice(&self.lambda);
+            y_guess.extend_from_slice(&self.nu);
+            qp.set_multipliers(&y_guess);
             let ready = match timed(&mut report.qp_time, || qp.setup(&data)) {
                 Ok(()) => true,
                 Err(e) => {
@@ -431,6 +413,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                             w_local[i] = w[i] + sol.x[i];
                         }
                         self.lambda.copy_from_slice(&sol.y_eq);
+                        self.nu.copy_from_slice(&sol.y_in);
                         ok = true;
                     } else {
                         tracing::warn!(agent = self.id, step = t, outer = l, inner = k, status = ?sol.status, "local QP failed; falling back to the shifted candidate");
@@ -440,65 +423,14 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     report.qp_fallbacks += 1;
                     w_local.copy_from_slice(&candidate);
                 }
-
-                // Consensus, owner-based: holders send me their copies of my outputs, I
-                // average (in ascending id order, so every run sums identically) and reply.
-                for &(j, start) in &lay.copies {
-                    let msg = Message {
-                        header: self.header(t, l, k),
-                        payload: Payload::Proposal(Proposal {
-                            to: j,
-                            values: w_local[start..start + ylen].to_vec(),
-                        }),
-                    };
-                    tr.send(j, &msg)?;
-                }
-                let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
-                for &j in &neighbours {
-                    let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
-                    let Payload::Proposal(p) = m.payload else {
-                        unreachable!("key matched a proposal")
-                    };
-                    check_len(j, "proposal", p.values.len(), ylen)?;
-                    proposals.insert(j, p.values);
-                }
-                let mut avg = vec![0.0; ylen];
-                for &h in &holders_me {
-                    let src: &[f64] = if h == self.id {
-                        &w_local[yt..yt + ylen]
-                    } else {
-                        &proposals[&h]
-                    };
-                    for (a, v) in avg.iter_mut().zip(src) {
-                        *a += v;
-                    }
-                }
-                let count = holders_me.len() as f64;
-                avg.iter_mut().for_each(|a| *a /= count);
-                let reply = Message {
-                    header: self.header(t, l, k),
-                    payload: Payload::Consensus(Consensus {
-                        values: avg.clone(),
-                    }),
-                };
-                for &j in &neighbours {
-                    tr.send(j, &reply)?;
-                }
-                zbar.copy_from_slice(&w_local);
-                zbar[yt..yt + ylen].copy_from_slice(&avg);
-                for &(j, start) in &lay.copies {
-                    let m = timed(&mut wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
-                    let Payload::Consensus(c) = m.payload else {
-                        unreachable!("key matched a consensus")
-                    };
-                    check_len(j, "consensus", c.values.len(), ylen)?;
-                    zbar[start..start + ylen].copy_from_slice(&c.values);
-                }
+                self.consensus(t, l, k, &lay, &w_local, &mut zbar, tr, &mut wait)?;
                 let mut residual = 0.0f64;
-                for i in yt..n {
-                    let r = w_local[i] - zbar[i];
-                    self.gamma[i] += rho * r;
-                    residual = residual.max(r.abs());
+                for range in lay.own_shared().into_iter().chain(copy_ranges(&lay)) {
+                    for i in range {
+                        let r = w_local[i] - zbar[i];
+                        self.gamma[i] += rho * r;
+                        residual = residual.max(r.abs());
+                    }
                 }
                 report.consensus_residual.push(residual);
             }
@@ -510,6 +442,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         report.u0 = (0..NU)
             .map(|a| w_local[lay.u(0) + a].clamp(self.spec.u_lb[a], self.spec.u_ub[a]))
             .collect();
+        let (yt, ylen) = (lay.yt(), lay.y_len());
         self.y_pr = Some(shift_output(&self.spec, &w_local[yt..yt + ylen]));
         self.prev = Some(w_local.clone());
         self.omit_change_once = false;
@@ -518,6 +451,161 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         report.wait_time = wait;
         Ok(report)
     }
+
+    /// Plans: every neighbour's copy of my shared blocks starts at my candidate's.
+    fn exchange_plans(
+        &self,
+        t: u32,
+        lay: &Layout,
+        w: &mut [f64],
+        tr: &mut dyn Transport,
+        wait: &mut f64,
+    ) -> Result<(), TransportError> {
+        let (yt, ylen) = (lay.yt(), lay.y_len());
+        let states = lay.x(1)..lay.x(lay.horizon) + NX;
+        let plan = Message {
+            header: self.header(t, 0, 0),
+            payload: Payload::Plan(Plan {
+                cooperation_output: w[yt..yt + ylen].to_vec(),
+                predicted_states: w[states.clone()].to_vec(),
+            }),
+        };
+        for j in lay.neighbours() {
+            tr.send(j, &plan)?;
+        }
+        for &(j, start) in &lay.copies {
+            let m = timed(wait, || tr.recv(self.key(j, Kind::Plan, t, 0, 0)))?;
+            let Payload::Plan(p) = m.payload else {
+                unreachable!("key matched a plan")
+            };
+            check_len(j, "plan", p.cooperation_output.len(), ylen)?;
+            w[start..start + ylen].copy_from_slice(&p.cooperation_output);
+            if lay.share_states {
+                check_len(j, "plan's states", p.predicted_states.len(), states.len())?;
+                let s = start + ylen;
+                w[s..s + states.len()].copy_from_slice(&p.predicted_states);
+            }
+        }
+        Ok(())
+    }
+
+    /// The working set moves with the warm start: one stage earlier. It is always set
+    /// (also to nothing), so the backend starts the step from this working set alone and
+    /// a step solved again after a rollback takes the same path. Statuses past the
+    /// variables (inequality rows' slacks) are kept as they are.
+    fn shift_working_set(&mut self, lay: &Layout) {
+        if self.prev.is_none() {
+            return;
+        }
+        let n = lay.n;
+        let st = self
+            .qp
+            .active_set()
+            .filter(|a| a.len() >= n)
+            .map(|st| {
+                let mut s = shift_status(&self.spec, lay, &st[..n]);
+                s.extend_from_slice(&st[n..]);
+                s
+            })
+            .unwrap_or_default();
+        self.qp.set_active_set(st);
+    }
+
+    /// Consensus, owner-based: holders send me their copies of my blocks, I average (in
+    /// ascending id order, so every run sums identically) and reply; `zbar` becomes the
+    /// local solution with every shared block replaced by its average.
+    #[allow(clippy::too_many_arguments)]
+    fn consensus(
+        &self,
+        t: u32,
+        l: usize,
+        k: usize,
+        lay: &Layout,
+        w_local: &[f64],
+        zbar: &mut [f64],
+        tr: &mut dyn Transport,
+        wait: &mut f64,
+    ) -> Result<(), TransportError> {
+        let clen = lay.copy_len();
+        for &(j, start) in &lay.copies {
+            let msg = Message {
+                header: self.header(t, l, k),
+                payload: Payload::Proposal(Proposal {
+                    to: j,
+                    values: w_local[start..start + clen].to_vec(),
+                }),
+            };
+            tr.send(j, &msg)?;
+        }
+        let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
+        for j in lay.neighbours() {
+            let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
+            let Payload::Proposal(p) = m.payload else {
+                unreachable!("key matched a proposal")
+            };
+            check_len(j, "proposal", p.values.len(), clen)?;
+            proposals.insert(j, p.values);
+        }
+        let own: Vec<f64> = lay
+            .own_shared()
+            .into_iter()
+            .flat_map(|r| w_local[r].iter().copied())
+            .collect();
+        let mut avg = vec![0.0; clen];
+        let holders = self.holders.get(&self.id);
+        let mut count = 0usize;
+        for h in holders.into_iter().flatten().copied().chain(
+            // Without a holder set (not in the topology) the agent holds its blocks alone.
+            holders.is_none().then_some(self.id),
+        ) {
+            let src: &[f64] = if h == self.id { &own } else { &proposals[&h] };
+            for (a, v) in avg.iter_mut().zip(src) {
+                *a += v;
+            }
+            count += 1;
+        }
+        let count = count as f64;
+        avg.iter_mut().for_each(|a| *a /= count);
+        let reply = Message {
+            header: self.header(t, l, k),
+            payload: Payload::Consensus(Consensus {
+                values: avg.clone(),
+            }),
+        };
+        for j in lay.neighbours() {
+            tr.send(j, &reply)?;
+        }
+        zbar.copy_from_slice(w_local);
+        let mut at = 0;
+        for r in lay.own_shared() {
+            let len = r.len();
+            zbar[r].copy_from_slice(&avg[at..at + len]);
+            at += len;
+        }
+        for &(j, start) in &lay.copies {
+            let m = timed(wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
+            let Payload::Consensus(c) = m.payload else {
+                unreachable!("key matched a consensus")
+            };
+            check_len(j, "consensus", c.values.len(), clen)?;
+            zbar[start..start + clen].copy_from_slice(&c.values);
+        }
+        Ok(())
+    }
+}
+
+fn layout_for<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    neighbours: &[AgentId],
+) -> Layout {
+    let (nn, tt, p) = (spec.horizon, spec.period, spec.p());
+    Layout::new(nn, tt, NX, NU, p, neighbours, spec.share_states)
+}
+
+/// The copies' index ranges, in layout order.
+fn copy_ranges(lay: &Layout) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+    let clen = lay.copy_len();
+    lay.copies.iter().map(move |&(_, s)| s..s + clen)
 }
 
 /// The QP of one outer iteration at `w` with multipliers `lambda`, in the step `d = z − w`:
@@ -528,13 +616,20 @@ pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     nlp: &Nlp<M, NX, NU>,
     w: &[f64],
     lambda: &[f64],
+    nu: &[f64],
     convexifier: &mut Convexifier,
     rho: f64,
+    drop_curvature: bool,
 ) -> (QpData, ConvexifyInfo) {
     let n = nlp.n;
-    let lin = nlp.linearize(w, lambda);
-    let (mut p, info) =
-        convexifier.convexify(n, &lin.h_cost, &lin.h_constraints, lin.multipliers_zero);
+    let lin = nlp.linearize(w, lambda, nu);
+    let (mut p, info) = convexifier.convexify(
+        n,
+        &lin.h_cost,
+        &lin.h_constraints,
+        lin.multipliers_zero,
+        drop_curvature,
+    );
     for k in 0..n {
         p.push(k, k, rho);
     }
@@ -545,6 +640,19 @@ pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         a_eq: lin.jac,
         lb: (0..n).map(|k| nlp.lb[k] - w[k]).collect(),
         ub: (0..n).map(|k| nlp.ub[k] - w[k]).collect(),
+        l_in: nlp
+            .ineq_rows
+            .iter()
+            .zip(&lin.g)
+            .map(|(r, g)| r.lo - g)
+            .collect(),
+        u_in: nlp
+            .ineq_rows
+            .iter()
+            .zip(&lin.g)
+            .map(|(r, g)| r.hi - g)
+            .collect(),
+        a_in: lin.jac_in,
     };
     (data, info)
 }

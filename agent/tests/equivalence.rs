@@ -60,10 +60,11 @@ fn compare(s: &Scenario) -> Outcome {
             layout: sv.layout(),
             w: cands[i].clone(),
             lambda: vec![0.0; m_eq],
+            nu: vec![0.0; nlps[i].m_in()],
             convexifier: Convexifier::default(),
         })
         .collect();
-    let statuses = centralized_sqp(&mut oracle, setup.settings.sqp_iterations);
+    let statuses = centralized_sqp(&mut oracle, setup.settings.sqp_iterations, true);
     assert!(
         statuses.iter().all(|s| s.usable()),
         "centralized QPs: {statuses:?}"

@@ -50,8 +50,10 @@ fn local_qp(c: &mut Criterion) {
         &nlp,
         &w,
         &lambda,
+        &[],
         &mut Convexifier::default(),
         s.mpc.admm_penalty,
+        true,
     );
     let mut g = c.benchmark_group("local_qp");
     g.bench_function("clarabel_setup_and_solve", |b| {
