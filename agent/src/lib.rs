@@ -7,20 +7,19 @@
 //! - [`qp`]: the QP backend trait and its Clarabel implementation;
 //! - [`solver`]: one agent's d-SQP/ADMM over a [`transport::Transport`];
 //! - [`oracle`]: the centralized SQP of the same problem, for checks;
-//! - [`setup`]: scenario → solver pieces.
+//! - [`kinds`]: the scenario kinds (satellites, narrow path): scenario → solver pieces.
 #![deny(missing_docs)]
 // Index loops mirror the stage-wise math of the problem; iterator chains would hide it.
 #![allow(clippy::needless_range_loop)]
 
 pub mod active_set;
 pub mod convexify;
-pub mod logging;
+pub mod kinds;
 pub mod nlp;
 pub mod oracle;
 pub mod problem;
 pub mod process;
 pub mod qp;
-pub mod setup;
 pub mod solver;
 pub mod sparse;
 pub mod team;

@@ -165,22 +165,75 @@ impl IneqRow {
         (self.f)(&args).re
     }
 
-    /// Value, gradient (per argument) and the upper triangle of the Hessian (pairs
-    /// `a ≤ b` in row-major order).
-    fn derivatives(&self, z: &[f64], want_hessian: bool) -> (f64, Vec<f64>, Vec<f64>) {
-        let k = self.vars.len();
+    /// Value, gradient (per argument) and, if wanted, the upper triangle of the Hessian
+    /// (pairs `a ≤ b` in row-major order) at `z`.
+    pub fn derivatives(&self, z: &[f64], want_hessian: bool) -> (f64, Vec<f64>, Vec<f64>) {
+        derivatives(&self.vars, &self.f, z, want_hessian)
+    }
+}
+
+/// A smooth, non-quadratic objective term `f(z[vars])` (e.g. a Pseudo-Huber cost).
+#[derive(Clone)]
+pub struct SmoothTerm {
+    /// The cost part it is reported under.
+    pub part: CostPart,
+    /// The variables `f` takes, in its argument order.
+    pub vars: Vec<usize>,
+    /// The function.
+    pub f: RowFn,
+}
+
+impl ObjectiveTerm for SmoothTerm {
+    fn part(&self) -> CostPart {
+        self.part
+    }
+    fn value(&self, z: &[f64]) -> f64 {
+        let args: Vec<HyperDual64> = self
+            .vars
+            .iter()
+            .map(|&i| HyperDual64::from_re(z[i]))
+            .collect();
+        (self.f)(&args).re
+    }
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
+        let (_, grad, _) = derivatives(&self.vars, &self.f, z, false);
+        for (&i, d) in self.vars.iter().zip(grad) {
+            g[i] += d;
+        }
+    }
+    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
+        let (_, _, hess) = derivatives(&self.vars, &self.f, z, true);
+        let mut it = hess.into_iter();
+        for a in 0..self.vars.len() {
+            for b in a..self.vars.len() {
+                h.push_sym_upper(self.vars[a], self.vars[b], it.next().unwrap_or(0.0));
+            }
+        }
+    }
+}
+
+/// Value, gradient (per argument) and the upper triangle of the Hessian (pairs `a ≤ b` in
+/// row-major order) of `f(z[vars])`, one hyper-dual evaluation per pair.
+fn derivatives(
+    vars: &[usize],
+    f: &RowFn,
+    z: &[f64],
+    want_hessian: bool,
+) -> (f64, Vec<f64>, Vec<f64>) {
+    {
+        let k = vars.len();
         let seeded = |a: usize, b: usize| -> HyperDual64 {
             let args: Vec<HyperDual64> = (0..k)
                 .map(|c| {
                     HyperDual64::new(
-                        z[self.vars[c]],
+                        z[vars[c]],
                         if c == a { 1.0 } else { 0.0 },
                         if c == b { 1.0 } else { 0.0 },
                         0.0,
                     )
                 })
                 .collect();
-            (self.f)(&args)
+            f(&args)
         };
         let mut value = 0.0;
         let mut grad = vec![0.0; k];
@@ -201,7 +254,7 @@ impl IneqRow {
             }
         }
         if k == 0 {
-            value = (self.f)(&[]).re;
+            value = f(&[]).re;
         }
         (value, grad, hess)
     }

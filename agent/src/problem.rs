@@ -14,7 +14,6 @@
 //! that amount, `period_offset`, in periodicity, terminal equality, stage cost and shifts.
 
 use crate::nlp::{CostPart, DynBlock, IneqRow, LinRow, Nlp, ObjectiveTerm, Quadratic, StateSource};
-use crate::sparse::Triplets;
 use dyncoop_dynamics::{Dynamics, Sampled};
 use dyncoop_protocol::AgentId;
 use nalgebra::SVector;
@@ -48,6 +47,10 @@ pub struct MpcSpec<const NX: usize, const NU: usize> {
     pub ut_lb: [f64; NU],
     /// Upper bounds on the reference inputs.
     pub ut_ub: [f64; NU],
+    /// Bounds on the reference outputs `y_T` (length `p`; infinite for none).
+    pub yt_lb: Vec<f64>,
+    /// Upper bounds on the reference outputs.
+    pub yt_ub: Vec<f64>,
     /// What a periodic trajectory gains per period (satellites: 2π in θ).
     pub period_offset: [f64; NX],
     /// State components that form the cooperation output.
@@ -221,54 +224,6 @@ pub trait CooperationObjective: Send + Sync {
     }
 }
 
-/// The constellation objective: `W_i = w·|N_i| Σ_{j∈N_i} Σ_τ Δθ_ij(τ)²` with
-/// `Δθ_ij = ŷ_j − y_i − spacing` for `i < j` and `y_i − ŷ_j − spacing` for `i > j`.
-#[derive(Debug, Clone, Copy)]
-pub struct Constellation {
-    /// Desired spacing, rad.
-    pub spacing: f64,
-    /// The weight `w` (the paper's ½).
-    pub weight: f64,
-}
-
-struct ConstellationTerm {
-    quad: Quadratic,
-}
-
-impl CooperationObjective for Constellation {
-    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
-        let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
-        let w = self.weight * layout.copies.len() as f64;
-        for &(j, start) in &layout.copies {
-            for k in 0..layout.y_len() {
-                let (yi, yj) = (layout.yt() + k, start + k);
-                let coeffs = if me < j {
-                    [(yj, 1.0), (yi, -1.0)]
-                } else {
-                    [(yi, 1.0), (yj, -1.0)]
-                };
-                quad.add_squared_residual(&coeffs, self.spacing, w);
-            }
-        }
-        Box::new(ConstellationTerm { quad })
-    }
-}
-
-impl ObjectiveTerm for ConstellationTerm {
-    fn part(&self) -> CostPart {
-        CostPart::Cooperation
-    }
-    fn value(&self, z: &[f64]) -> f64 {
-        self.quad.value(z)
-    }
-    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
-        self.quad.add_gradient(z, g)
-    }
-    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
-        self.quad.add_hessian(z, h)
-    }
-}
-
 /// Build agent `me`'s NLP at a time step.
 ///
 /// `x0` is the measured state (internal units). `y_pr` is the previous cooperation output
@@ -307,6 +262,10 @@ where
         for a in 0..NX {
             lb[layout.xt(tau) + a] = spec.xt_lb[a];
             ub[layout.xt(tau) + a] = spec.xt_ub[a];
+        }
+        for c in 0..spec.p() {
+            lb[layout.yt() + tau * spec.p() + c] = spec.yt_lb[c];
+            ub[layout.yt() + tau * spec.p() + c] = spec.yt_ub[c];
         }
     }
 

@@ -1,23 +1,17 @@
 //! The agent process: the core solver over iceoryx2, driven by the plant's measurements and
 //! the launcher's control messages.
 
-use crate::setup::SatelliteSetup;
+use crate::kinds::{with_kind, Model, Setup, WithKind};
 use crate::solver::{AgentSolver, SolverState};
 use crate::transport::{Transport, TransportError};
-use dyncoop_dynamics::Satellite;
+use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::{
     now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload, Scenario,
 };
 use nalgebra::SVector;
 use std::collections::{HashMap, VecDeque};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// Endpoint name of agent `id`.
-pub fn agent_name(id: AgentId) -> String {
-    format!("agent-{id}")
-}
 
 /// [`Transport`] over an iceoryx2 [`Endpoint`]. Control and measurement messages that arrive
 /// while the solver waits are queued for the process loop; a control message interrupts the
@@ -259,6 +253,29 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     if !scenario.agent_ids().contains(&id) {
         return Err(AgentProcessError::UnknownAgent(id));
     }
+    struct Agent<'a> {
+        scenario: &'a Scenario,
+        id: AgentId,
+        run: u64,
+    }
+    impl WithKind for Agent<'_> {
+        type Output = Result<(), AgentProcessError>;
+        fn run<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+            self,
+            setup: Setup<M, NX, NU>,
+        ) -> Self::Output {
+            run_agent_with(self.scenario, &setup, self.id, self.run)
+        }
+    }
+    with_kind(scenario, Agent { scenario, id, run })
+}
+
+fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    scenario: &Scenario,
+    setup: &Setup<M, NX, NU>,
+    id: AgentId,
+    run: u64,
+) -> Result<(), AgentProcessError> {
     let ns = RunNamespace::for_run(run);
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
@@ -268,17 +285,8 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
     for other in scenario.agent_ids().into_iter().filter(|&a| a != id) {
         ep.connect(&agent_name(other))?;
     }
-    let setup = SatelliteSetup::from_scenario(scenario);
     let alive = scenario.agent_ids().into_iter().collect();
-    let mut solver: AgentSolver<Satellite, 4, 2> = AgentSolver::new(
-        id,
-        run,
-        setup.model,
-        setup.spec.clone(),
-        Arc::new(setup.coop),
-        setup.settings,
-        &scenario.topology(&alive),
-    );
+    let mut solver = setup.solver(id, run, &scenario.topology(&alive));
     let deadline = Duration::from_secs_f64(scenario.runtime.deadline_s);
     let mut tr = IpcTransport::new(ep, id, run, deadline);
     tr.set_topology(0, &solver.layout().neighbours());
@@ -286,7 +294,7 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
         |step: u32, epoch: u32, payload: Payload| Message::control(run, id, epoch, step, payload);
     tr.send_to(&hello(0, 0, Payload::Ready), &["launcher"])?;
     // The step being solved: its measurement and the solver state at its start.
-    let mut current: Option<(u32, SVector<f64, 4>, SolverState)> = None;
+    let mut current: Option<(u32, SVector<f64, NX>, SolverState)> = None;
     let mut started = false;
     let mut deferred: Vec<Control> = Vec::new();
     let parent = dyncoop_protocol::ipc::ParentWatch::new();
@@ -335,11 +343,11 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
             let Some((_, xs)) = m.states.iter().find(|(a, _)| *a == id) else {
                 continue;
             };
-            if xs.len() != 4 || xs.iter().any(|v| !v.is_finite()) {
+            if xs.len() != NX || xs.iter().any(|v| !v.is_finite()) {
                 tracing::warn!(
                     step = h.step,
                     states = xs.len(),
-                    "dropping a measurement that is not 4 finite states"
+                    "dropping a measurement that is not {NX} finite states"
                 );
                 continue;
             }
@@ -362,11 +370,11 @@ pub fn run_agent(scenario: &Scenario, id: AgentId, run: u64) -> Result<(), Agent
 }
 
 /// Adopt a topology now; re-solves the step under way. Returns false if this agent was removed.
-fn adopt(
-    solver: &mut AgentSolver<Satellite, 4, 2>,
+fn adopt<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    solver: &mut AgentSolver<M, NX, NU>,
     tr: &mut IpcTransport,
     c: Control,
-    current: &mut Option<(u32, SVector<f64, 4>, SolverState)>,
+    current: &mut Option<(u32, SVector<f64, NX>, SolverState)>,
     hello: &impl Fn(u32, u32, Payload) -> Message,
 ) -> Result<bool, AgentProcessError> {
     let Control::Topology {
@@ -401,12 +409,12 @@ fn adopt(
     Ok(true)
 }
 
-fn solve(
-    solver: &mut AgentSolver<Satellite, 4, 2>,
+fn solve<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    solver: &mut AgentSolver<M, NX, NU>,
     tr: &mut IpcTransport,
     step: u32,
-    x: &SVector<f64, 4>,
-    current: &mut Option<(u32, SVector<f64, 4>, SolverState)>,
+    x: &SVector<f64, NX>,
+    current: &mut Option<(u32, SVector<f64, NX>, SolverState)>,
     hello: &impl Fn(u32, u32, Payload) -> Message,
 ) -> Result<(), AgentProcessError> {
     match solver.step(step, x, tr) {
@@ -414,7 +422,7 @@ fn solve(
             let act = Actuation {
                 input: solver.input_to_si(&r.u0),
                 predicted_states: r.w
-                    [solver.layout().x(1)..solver.layout().x(solver.layout().horizon) + 4]
+                    [solver.layout().x(1)..solver.layout().x(solver.layout().horizon) + NX]
                     .to_vec(),
                 cooperation_output: r.w
                     [solver.layout().yt()..solver.layout().yt() + solver.layout().y_len()]

@@ -4,8 +4,8 @@
 //! Clarabel's objective.
 
 use dyncoop_agent::active_set::ActiveSetQp;
+use dyncoop_agent::kinds::satellites;
 use dyncoop_agent::qp::{kkt_errors, ClarabelQp, QpBackend, QpData, QpSolution};
-use dyncoop_agent::setup::SatelliteSetup;
 use dyncoop_agent::team::Team;
 use dyncoop_protocol::Scenario;
 use std::sync::{Arc, Mutex};
@@ -121,7 +121,7 @@ fn active_set_matches_clarabel_on_satellite_qps_works() {
     let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
     let path = format!("{}/../scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
     let s = Scenario::load(std::path::Path::new(&path)).unwrap();
-    let setup = SatelliteSetup::from_scenario(&s);
+    let setup = satellites::setup(&s);
     let stats = Arc::new(Mutex::new(Stats::default()));
     let solvers = setup
         .solvers(&s, 0)
@@ -158,7 +158,7 @@ fn replay_timing() {
     let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
     let path = format!("{}/../scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
     let s = Scenario::load(std::path::Path::new(&path)).unwrap();
-    let setup = SatelliteSetup::from_scenario(&s);
+    let setup = satellites::setup(&s);
     let logs: Vec<Arc<Mutex<Vec<RecordedSetup>>>> =
         (0..s.agents.len()).map(|_| Arc::default()).collect();
     let solvers = setup

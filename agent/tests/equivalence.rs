@@ -3,8 +3,8 @@
 //! convexification rule per agent, one QP per outer iteration).
 
 use dyncoop_agent::convexify::Convexifier;
+use dyncoop_agent::kinds::{satellites, synced_candidates};
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
-use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::Scenario;
@@ -43,7 +43,7 @@ struct Outcome {
 }
 
 fn compare(s: &Scenario) -> Outcome {
-    let setup = SatelliteSetup::from_scenario(s);
+    let setup = satellites::setup(s);
     let x0 = setup.initial_states(s);
 
     // Centralized: the same candidates with copies synchronized to the owners' outputs.

@@ -1,7 +1,7 @@
 //! Numbers of the authors' formulation (their units: Mm, Mm/s, MN), recomputed from their
 //! definitions: the sampled model, the reference orbit, and the cost at the t = 0 warm start.
 
-use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
+use dyncoop_agent::kinds::{satellites, synced_candidates};
 use dyncoop_protocol::Scenario;
 use nalgebra::SVector;
 
@@ -16,8 +16,8 @@ fn scenario() -> Scenario {
 /// integrates in SI and converts, so agreement to ~1e-12 relative shows the scaling is theirs.
 #[test]
 fn sampled_model_matches_reference_units_works() {
-    let setup = SatelliteSetup::from_scenario(&scenario());
-    assert!((setup.r_ref / 1e6 - 6.84823395327398).abs() < 1e-12);
+    let setup = satellites::setup(&scenario());
+    assert!((satellites::reference_radius(&scenario()) / 1e6 - 6.84823395327398).abs() < 1e-12);
     let w0 = 1.114039948081487e-3;
     let x = SVector::from([0.0, 0.0, 0.0, w0]);
     let cases: [([f64; 2], [f64; 4]); 2] = [
@@ -60,7 +60,7 @@ fn sampled_model_matches_reference_units_works() {
 #[test]
 fn warm_start_cost_matches_reference_works() {
     let s = scenario();
-    let setup = SatelliteSetup::from_scenario(&s);
+    let setup = satellites::setup(&s);
     let solvers = setup.solvers(&s, 0);
     let x0 = setup.initial_states(&s);
     let cands = synced_candidates(&solvers, &x0);

@@ -6,10 +6,12 @@
 #![deny(missing_docs)]
 
 pub mod discretize;
+pub mod double_integrator;
 pub mod satellite;
 pub mod scaling;
 
 pub use discretize::{euler_step, rk4_step, Integrator};
+pub use double_integrator::DoubleIntegrator;
 pub use satellite::Satellite;
 pub use scaling::{Sampled, Scaling};
 

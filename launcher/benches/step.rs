@@ -10,8 +10,8 @@
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use dyncoop_agent::active_set::ActiveSetQp;
 use dyncoop_agent::convexify::Convexifier;
+use dyncoop_agent::kinds::{satellites, synced_candidates};
 use dyncoop_agent::qp::{ClarabelQp, QpBackend};
-use dyncoop_agent::setup::{synced_candidates, SatelliteSetup};
 use dyncoop_agent::solver::outer_qp;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
@@ -30,7 +30,7 @@ fn scenario(name: &str) -> Scenario {
 }
 
 fn team(s: &Scenario) -> (Team<Satellite, 4, 2>, Vec<SVector<f64, 4>>) {
-    let setup = SatelliteSetup::from_scenario(s);
+    let setup = satellites::setup(s);
     (
         Team::new(setup.solvers(s, 0), Duration::from_secs(300)),
         setup.initial_states(s),

@@ -12,7 +12,7 @@ pub mod summary;
 pub mod traffic;
 
 use anyhow::Context;
-use dyncoop_agent::setup::SatelliteSetup;
+use dyncoop_agent::kinds::{with_kind, Model, Setup, WithKind};
 use dyncoop_agent::team::Team;
 use dyncoop_plant_sim::record::{record_step, AgentStep};
 use dyncoop_protocol::{AgentId, Scenario};
@@ -122,12 +122,55 @@ fn closed_loop(
     opts: &RunOptions,
     summary: &mut Summary,
 ) -> anyhow::Result<()> {
-    let setup = SatelliteSetup::from_scenario(s);
+    struct ClosedLoop<'a> {
+        s: &'a Scenario,
+        steps: u32,
+        dir: &'a Path,
+        opts: &'a RunOptions,
+        summary: &'a mut Summary,
+    }
+    impl WithKind for ClosedLoop<'_> {
+        type Output = anyhow::Result<()>;
+        fn run<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+            self,
+            setup: Setup<M, NX, NU>,
+        ) -> Self::Output {
+            closed_loop_with(
+                &setup,
+                self.s,
+                self.steps,
+                self.dir,
+                self.opts,
+                self.summary,
+            )
+        }
+    }
+    with_kind(
+        s,
+        ClosedLoop {
+            s,
+            steps,
+            dir,
+            opts,
+            summary,
+        },
+    )
+}
+
+fn closed_loop_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    setup: &Setup<M, NX, NU>,
+    s: &Scenario,
+    steps: u32,
+    dir: &Path,
+    opts: &RunOptions,
+    summary: &mut Summary,
+) -> anyhow::Result<()> {
     let deadline = Duration::from_secs_f64(s.runtime.deadline_s);
     let mut alive: BTreeSet<AgentId> = s.agent_ids().into_iter().collect();
     let solvers = setup.solvers(s, 0);
     let mut team = Team::new(solvers, deadline);
-    let (mut plant, mut csv) = dyncoop_plant_sim::satellite_plant(s, &setup, dir)?;
+    // The plant is the same model in SI with the scenario's plant integrator.
+    let (mut plant, mut csv) = dyncoop_plant_sim::plant_of(setup.model.model.clone(), s, dir)?;
     let scaling = setup.model.scaling;
     let (c, mut epoch) = (&s.constraints, 0u32);
     let progress = progress::Progress::new(steps, opts.progress);
@@ -154,7 +197,7 @@ fn closed_loop(
             tracing::info!(step = t, agents = ?gone, epoch, "agents removed");
         }
         let states = plant.states().clone();
-        let x0: Vec<SVector<f64, 4>> = team
+        let x0: Vec<SVector<f64, NX>> = team
             .ids()
             .iter()
             .map(|id| scaling.state_from_si(&states[id]))
@@ -164,20 +207,23 @@ fn closed_loop(
         let wall = t0.elapsed().as_secs_f64();
         let mut contrib = BTreeMap::new();
         for (id, r) in team.ids().into_iter().zip(&reports) {
-            let u = scaling.input_to_si(&SVector::<f64, 2>::from_column_slice(&r.u0));
-            let stats = r.stats();
-            contrib.insert(
-                id,
-                AgentStep {
-                    x: states[&id],
-                    u,
-                    stats,
-                },
-            );
+            let u = scaling.input_to_si(&SVector::<f64, NU>::from_column_slice(&r.u0));
+            contrib.insert(id, (u, r.stats()));
         }
+        let rows: BTreeMap<AgentId, _> = contrib
+            .iter()
+            .map(|(id, (u, _))| (*id, (states[id], *u)))
+            .collect();
+        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, (u, _))| (*id, *u)).collect();
+        let contrib: BTreeMap<_, _> = contrib
+            .into_iter()
+            .map(|(id, (u, stats))| {
+                let x = states[&id].as_slice().to_vec();
+                let u = u.as_slice().to_vec();
+                (id, AgentStep { x, u, stats })
+            })
+            .collect();
         let rec = record_step(t, wall, &contrib, c);
-        let rows: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, (a.x, a.u))).collect();
-        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, a.u)).collect();
         csv.write_step(t, &rows)?;
         plant.step(t, &inputs)?;
         summary.qp_fallbacks += rec.qp_fallbacks as u64;

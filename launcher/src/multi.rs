@@ -3,9 +3,9 @@
 use crate::summary::{EventRecord, FailureRecord, StepRecord, Summary};
 use crate::RunOptions;
 use anyhow::{bail, Context};
-use dyncoop_agent::process::agent_name;
+use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::{now_us, AgentId, Control, Message, Payload, Scenario};
+use dyncoop_protocol::{now_us, AgentId, Control, Message, Payload, Scenario, TopologyCause};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -78,7 +78,7 @@ impl Launch {
         s: &Scenario,
         from_step: u32,
         gone: &[AgentId],
-        cause: &str,
+        cause: TopologyCause,
     ) -> anyhow::Result<u32> {
         for g in gone {
             self.alive.remove(g);
@@ -89,7 +89,7 @@ impl Launch {
             epoch = self.epoch,
             from_step,
             ?gone,
-            cause,
+            %cause,
             "announcing topology"
         );
         self.broadcast(
@@ -98,7 +98,7 @@ impl Launch {
                 epoch: self.epoch,
                 from_step,
                 neighbours,
-                cause: cause.into(),
+                cause,
             },
             &s.agent_ids(),
         )?;
@@ -366,7 +366,7 @@ fn supervise_inner(
             epoch: 0,
             from_step: 0,
             neighbours: s.topology(&l.alive),
-            cause: "start".into(),
+            cause: TopologyCause::Start,
         },
         &all,
     )?;
@@ -444,7 +444,7 @@ fn supervise_inner(
                     .filter(|a| l.alive.contains(a))
                     .collect();
                 removed_by_us.extend(gone.iter().map(|&a| (a, ev.step)));
-                let epoch = l.announce(s, ev.step, &gone, "scripted")?;
+                let epoch = l.announce(s, ev.step, &gone, TopologyCause::Scripted)?;
                 summary.events.push(EventRecord {
                     step: ev.step,
                     kind: "remove".into(),
@@ -463,7 +463,7 @@ fn supervise_inner(
                 continue;
             }
             removed_by_us.extend(gone.iter().map(|&a| (a, latest + 1)));
-            let epoch = l.announce(s, latest + 1, &gone, "command")?;
+            let epoch = l.announce(s, latest + 1, &gone, TopologyCause::Command)?;
             summary.events.push(EventRecord {
                 step: latest + 1,
                 kind: "remove (command)".into(),
@@ -544,7 +544,7 @@ fn supervise_inner(
                 bail!("the last agent ({name}) failed ({status})");
             }
             tracing::warn!(agent = id, %status, step = latest, pending, "agent failed; re-forming the topology");
-            let epoch = l.announce(s, latest, &[id], "failure")?;
+            let epoch = l.announce(s, latest, &[id], TopologyCause::Failure)?;
             if pending {
                 let early: Vec<AgentId> = removed_by_us
                     .iter()

@@ -1,10 +1,13 @@
 //! The paper's figures, drawn from a run folder's recorded files alone (SVG).
 //!
-//! A figure is a list of named series over steps plus the steps of topology events; each
-//! scenario kind maps its recorded columns onto figures ([`satellite_figures`]), so the
-//! next scenario's figures are one more such function.
+//! A figure is a list of named series plus the steps of topology events and, for maps,
+//! filled shapes (obstacles); each scenario kind maps its recorded columns onto figures
+//! ([`satellite_figures`], [`narrow_path_figures`]), and [`plot_run`] picks the kind from
+//! the run's resolved scenario.
 
 use anyhow::Context;
+use dyncoop_protocol::scenario::{NarrowPathSpec, TaskSpec};
+use dyncoop_protocol::Scenario;
 use plotters::prelude::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,6 +18,8 @@ pub struct Figure {
     pub file: String,
     /// Caption.
     pub title: String,
+    /// X axis label with unit.
+    pub x_desc: String,
     /// Y axis label with unit.
     pub y_desc: String,
     /// Series.
@@ -25,6 +30,28 @@ pub struct Figure {
     pub log_y: bool,
     /// A horizontal reference line (value, label).
     pub reference: Option<(f64, String)>,
+    /// Filled regions drawn under the series (label, closed polygon).
+    pub shapes: Vec<(String, Vec<(f64, f64)>)>,
+    /// Fixed axis ranges `(x0, x1, y0, y1)` instead of the data's.
+    pub view: Option<(f64, f64, f64, f64)>,
+}
+
+impl Figure {
+    /// A figure over time steps with no reference line, shapes or fixed view.
+    fn over_steps(file: &str, title: String, y_desc: String) -> Self {
+        Self {
+            file: file.into(),
+            title,
+            x_desc: "t (time steps)".into(),
+            y_desc,
+            series: Vec::new(),
+            events: Vec::new(),
+            log_y: false,
+            reference: None,
+            shapes: Vec::new(),
+            view: None,
+        }
+    }
 }
 
 /// Rows of `trajectories.csv` by column name.
@@ -89,18 +116,49 @@ fn column(t: &Trajectories, name: &str) -> anyhow::Result<usize> {
         .with_context(|| format!("trajectories.csv has no column {name}"))
 }
 
-/// The satellite figures: θ_i − θ_ref in degrees (paper Fig. 1), radii in km (Fig. 2),
-/// and the cost parts over steps.
+fn events_of(summary: &serde_json::Value) -> Vec<f64> {
+    summary["events"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|e| e["step"].as_f64()).collect())
+        .unwrap_or_default()
+}
+
+/// The cost parts over steps (log scale).
+fn cost_figure(summary: &serde_json::Value) -> Figure {
+    let per_step = summary["per_step"].as_array().cloned().unwrap_or_default();
+    // Zero (an omitted change penalty) has no place on a log axis: those steps are gaps.
+    let part = |k: &str| -> Vec<(f64, f64)> {
+        per_step
+            .iter()
+            .filter_map(|r| Some((r["step"].as_f64()?, r["cost"][k].as_f64()?)))
+            .filter(|(_, v)| *v > 0.0)
+            .collect()
+    };
+    let mut f = Figure::over_steps(
+        "cost.svg",
+        "Cost parts (sum over agents)".into(),
+        "cost".into(),
+    );
+    f.series = vec![
+        ("tracking".into(), part("tracking")),
+        ("cooperation".into(), part("cooperation")),
+        ("change".into(), part("change")),
+    ];
+    f.events = events_of(summary);
+    f.log_y = true;
+    f
+}
+
+/// The satellite figures: θ_i − θ_ref in degrees (paper Fig. 1), the radii as offsets
+/// from the reference orbit `r_ref` in km (Fig. 2), and the cost parts over steps.
 pub fn satellite_figures(
     t: &Trajectories,
     summary: &serde_json::Value,
     relative_to: u32,
+    r_ref: f64,
 ) -> anyhow::Result<Vec<Figure>> {
     let (ci, ri) = (column(t, "theta")?, column(t, "r")?);
-    let events: Vec<f64> = summary["events"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|e| e["step"].as_f64()).collect())
-        .unwrap_or_default();
+    let events = events_of(summary);
     let reference: BTreeMap<u32, f64> = t
         .by_agent
         .get(&relative_to)
@@ -123,57 +181,125 @@ pub fn satellite_figures(
         ));
         radius.push((
             format!("agent {a}"),
-            rows.iter().map(|(s, v)| (*s as f64, v[ri] / 1e3)).collect(),
+            rows.iter()
+                .map(|(s, v)| (*s as f64, (v[ri] - r_ref) / 1e3))
+                .collect(),
         ));
     }
-    let r0 = t
-        .by_agent
-        .values()
-        .next()
-        .and_then(|rows| rows.first())
-        .map(|(_, v)| v[ri] / 1e3);
-    let per_step = summary["per_step"].as_array().cloned().unwrap_or_default();
-    // Zero (an omitted change penalty) has no place on a log axis: those steps are gaps.
-    let part = |k: &str| -> Vec<(f64, f64)> {
-        per_step
-            .iter()
-            .filter_map(|r| Some((r["step"].as_f64()?, r["cost"][k].as_f64()?)))
-            .filter(|(_, v)| *v > 0.0)
-            .collect()
-    };
-    Ok(vec![
-        Figure {
-            file: "theta_rel.svg".into(),
-            title: format!("Relative angular positions (reference: agent {relative_to})"),
-            y_desc: format!("θi − θ{relative_to} (degrees)"),
-            series: theta,
-            events: events.clone(),
-            log_y: false,
-            reference: None,
-        },
-        Figure {
-            file: "radius.svg".into(),
-            title: "Orbital radii".into(),
-            y_desc: "ri (km)".into(),
-            series: radius,
-            events: events.clone(),
-            log_y: false,
-            reference: r0.map(|r| (r, "initial radius".into())),
-        },
-        Figure {
-            file: "cost.svg".into(),
-            title: "Cost parts (sum over agents)".into(),
-            y_desc: "cost".into(),
-            series: vec![
-                ("tracking".into(), part("tracking")),
-                ("cooperation".into(), part("cooperation")),
-                ("change".into(), part("change")),
-            ],
-            events,
-            log_y: true,
-            reference: None,
-        },
-    ])
+    let mut th = Figure::over_steps(
+        "theta_rel.svg",
+        format!("Relative angular positions (reference: agent {relative_to})"),
+        format!("θi − θ{relative_to} (degrees)"),
+    );
+    th.series = theta;
+    th.events = events.clone();
+    let mut rad = Figure::over_steps(
+        "radius.svg",
+        format!(
+            "Orbital radii, offset from the reference orbit ({:.3} km)",
+            r_ref / 1e3
+        ),
+        "ri − r_ref (km)".into(),
+    );
+    rad.series = radius;
+    rad.events = events;
+    rad.reference = Some((0.0, "reference orbit".into()));
+    Ok(vec![th, rad, cost_figure(summary)])
+}
+
+/// The closed boundary of the wall `(x/a)^e + (y − c)^e = 1`, as a polygon.
+fn superellipse(a: f64, c: f64, e: u32) -> Vec<(f64, f64)> {
+    let p = 2.0 / e as f64;
+    (0..=360)
+        .map(|k| {
+            let th = (k as f64).to_radians();
+            let (sn, cs) = th.sin_cos();
+            (
+                a * cs.signum() * cs.abs().powf(p),
+                c + sn.signum() * sn.abs().powf(p),
+            )
+        })
+        .collect()
+}
+
+/// The narrow-path figures: the agents' paths in the plane with the walls (and the
+/// reference's narrower walls) as in the paper's figure, the distance between the agents
+/// over time with the collision distance, and the cost parts.
+pub fn narrow_path_figures(
+    t: &Trajectories,
+    summary: &serde_json::Value,
+    np: &NarrowPathSpec,
+) -> anyhow::Result<Vec<Figure>> {
+    let (xi, yi) = (column(t, "p_x")?, column(t, "p_y")?);
+    let mut paths = Figure::over_steps(
+        "paths.svg",
+        "Paths through the narrow passage".into(),
+        "p_y (m)".into(),
+    );
+    paths.x_desc = "p_x (m)".into();
+    for (a, rows) in &t.by_agent {
+        paths.series.push((
+            format!("agent {a}"),
+            rows.iter().map(|(_, v)| (v[xi], v[yi])).collect(),
+        ));
+    }
+    let (a, e) = (np.wall_half_length, np.wall_exponent);
+    for c in [np.wall_offset, -np.wall_offset] {
+        paths.shapes.push(("wall".into(), superellipse(a, c, e)));
+    }
+    for c in [np.reference_wall_offset, -np.reference_wall_offset] {
+        paths
+            .shapes
+            .push(("wall on the reference".into(), superellipse(a, c, e)));
+    }
+    let x_max = paths
+        .series
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|q| q.0.abs()))
+        .fold(a, f64::max)
+        + 0.5;
+    // Across the pathway the interesting scale is its width, so y is zoomed (as the paper).
+    let y_max = paths
+        .series
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|q| q.1.abs()))
+        .fold(0.0, f64::max)
+        .max(np.wall_offset - 1.0)
+        * 2.0
+        + 0.1;
+    paths.view = Some((-x_max, x_max, -y_max, y_max));
+
+    // Smallest distance between any two agents at each step.
+    let mut at: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
+    for rows in t.by_agent.values() {
+        for (s, v) in rows {
+            at.entry(*s).or_default().push((v[xi], v[yi]));
+        }
+    }
+    let dist: Vec<(f64, f64)> = at
+        .iter()
+        .filter(|(_, p)| p.len() > 1)
+        .map(|(s, p)| {
+            let mut d = f64::INFINITY;
+            for i in 0..p.len() {
+                for j in i + 1..p.len() {
+                    d = d.min((p[i].0 - p[j].0).hypot(p[i].1 - p[j].1));
+                }
+            }
+            (*s as f64, d)
+        })
+        .collect();
+    let mut df = Figure::over_steps(
+        "distance.svg",
+        "Distance between the agents".into(),
+        "min ‖pi − pj‖ (m)".into(),
+    );
+    df.series = vec![("closest pair".into(), dist)];
+    df.reference = Some((np.collision_distance, "collision distance".into()));
+    df.events = events_of(summary);
+    // Log scale: the approach from tens of metres and the contact at 0.5 m both show.
+    df.log_y = true;
+    Ok(vec![paths, df, cost_figure(summary)])
 }
 
 const COLORS: [RGBColor; 6] = [
@@ -186,6 +312,9 @@ const COLORS: [RGBColor; 6] = [
 ];
 
 fn bounds(f: &Figure) -> (f64, f64, f64, f64) {
+    if let Some(v) = f.view {
+        return v;
+    }
     let pts = f.series.iter().flat_map(|(_, p)| p.iter());
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
@@ -210,7 +339,7 @@ fn bounds(f: &Figure) -> (f64, f64, f64, f64) {
         x1 = x0 + 1.0;
     }
     if f.log_y {
-        (x0, x1, y0.max(1e-16), (y1 * 2.0).max(y0 * 10.0))
+        (x0, x1, y0.max(1e-16) / 2.0, (y1 * 2.0).max(y0 * 10.0))
     } else {
         let pad = ((y1 - y0) * 0.05).max(1e-9 * y1.abs().max(1.0));
         (x0, x1, y0 - pad, y1 + pad)
@@ -220,10 +349,13 @@ fn bounds(f: &Figure) -> (f64, f64, f64, f64) {
 /// Draw one figure into `dir`.
 pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
     let path = dir.join(&f.file);
-    let root = SVGBackend::new(&path, (960, 480)).into_drawing_area();
+    let root = SVGBackend::new(&path, (1100, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The legend has its own column right of the chart, so it never covers the data.
+    let (main, side) = root.split_horizontally(900);
+    let mut legend: Vec<(String, ShapeStyle, bool)> = Vec::new();
     let (x0, x1, y0, y1) = bounds(f);
-    let mut b = ChartBuilder::on(&root);
+    let mut b = ChartBuilder::on(&main);
     b.caption(&f.title, ("sans-serif", 20))
         .margin(12)
         .x_label_area_size(44)
@@ -231,19 +363,43 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
     macro_rules! body {
         ($chart:expr) => {{
             let mut c = $chart;
+            let (xd, yd) = (decimals(x1 - x0), decimals(y1 - y0));
             let fmt = |v: &f64| {
                 if f.log_y {
-                    format!("{v:.0e}")
+                    log_label(*v)
                 } else {
-                    format!("{v}")
+                    tick(*v, yd)
                 }
             };
+            let xfmt = |v: &f64| tick(*v, xd);
             c.configure_mesh()
-                .x_desc("t (time steps)")
+                .x_desc(f.x_desc.as_str())
                 .y_desc(f.y_desc.as_str())
+                .x_label_formatter(&xfmt)
                 .y_label_formatter(&fmt)
                 .draw()
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
+            for (k, (label, poly)) in f.shapes.iter().enumerate() {
+                // The first of each label is filled, the others (a second kind) outlined.
+                let first = f.shapes.iter().position(|(l, _)| l == label) == Some(k);
+                let solid = f.shapes[0].0 == *label;
+                let grey = RGBColor(150, 150, 150);
+                let style = if solid {
+                    grey.mix(0.5).filled()
+                } else {
+                    grey.stroke_width(1)
+                };
+                if solid {
+                    c.draw_series(std::iter::once(Polygon::new(poly.clone(), style)))
+                        .map_err(|e| anyhow::anyhow!("{e}"))?;
+                } else {
+                    c.draw_series(DashedLineSeries::new(poly.iter().copied(), 4, 3, style))
+                        .map_err(|e| anyhow::anyhow!("{e}"))?;
+                }
+                if first {
+                    legend.push((label.clone(), style, solid));
+                }
+            }
             for &e in &f.events {
                 c.draw_series(DashedLineSeries::new(
                     vec![(e, y0), (e, y1)],
@@ -251,9 +407,12 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
                     4,
                     BLACK.mix(0.6).stroke_width(1),
                 ))
-                .map_err(|e| anyhow::anyhow!("{e}"))?
-                .label(format!("topology change (t = {e})"))
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+                legend.push((
+                    format!("topology change (t = {e})"),
+                    BLACK.mix(0.6).stroke_width(1),
+                    false,
+                ));
             }
             if let Some((r, label)) = &f.reference {
                 c.draw_series(DashedLineSeries::new(
@@ -262,27 +421,19 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
                     3,
                     RGBColor(128, 128, 128).stroke_width(2),
                 ))
-                .map_err(|e| anyhow::anyhow!("{e}"))?
-                .label(label.as_str())
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(128, 128, 128))
-                });
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+                legend.push((
+                    label.clone(),
+                    RGBColor(128, 128, 128).stroke_width(2),
+                    false,
+                ));
             }
             for (k, (label, pts)) in f.series.iter().enumerate() {
                 let color = COLORS[k % COLORS.len()];
                 c.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
-                    .map_err(|e| anyhow::anyhow!("{e}"))?
-                    .label(label.as_str())
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-                    });
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                legend.push((label.clone(), color.stroke_width(2), false));
             }
-            c.configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
         }};
     }
     if f.log_y {
@@ -294,13 +445,58 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(|e| anyhow::anyhow!("{e}"))?);
     }
+    for (k, (label, style, filled)) in legend.iter().enumerate() {
+        let y = 60 + 24 * k as i32;
+        let mark = if *filled {
+            side.draw(&Rectangle::new([(8, y - 5), (32, y + 5)], *style))
+        } else {
+            side.draw(&PathElement::new(vec![(8, y), (32, y)], *style))
+        };
+        mark.map_err(|e| anyhow::anyhow!("{e}"))?;
+        side.draw(&Text::new(
+            label.clone(),
+            (40, y - 7),
+            ("sans-serif", 14).into_font(),
+        ))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
     root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
-    drop(root);
+    drop((main, side, root));
     Ok(path)
 }
 
-/// Draw all figures of the run in `dir` from its files; returns their paths.
+/// A linear axis' tick label with `d` decimals. A tick at zero computed as −1e-17 would
+/// read "-0.0"; rounding first and adding `0.0` (which turns −0 into 0) prevents that.
+fn tick(v: f64, d: usize) -> String {
+    let p = 10f64.powi(d as i32);
+    format!("{:.d$}", (v * p).round() / p + 0.0)
+}
+
+/// A log axis' tick label: plain with two significant digits in a readable range, else
+/// in scientific notation.
+fn log_label(v: f64) -> String {
+    if (1e-3..1e4).contains(&v) {
+        let d = (1.0 - v.log10().floor()).max(0.0) as usize;
+        format!("{v:.d$}")
+    } else {
+        format!("{v:.0e}")
+    }
+}
+
+/// Digits after the point for tick labels over a range of `span`: about two significant
+/// digits of the tick step, none for steps of one or more.
+fn decimals(span: f64) -> usize {
+    if !(span.is_finite() && span > 0.0) {
+        return 0;
+    }
+    let step = span / 8.0;
+    (-(step.log10().floor())).clamp(0.0, 12.0) as usize
+}
+
+/// Draw all figures of the run in `dir` from its files (the resolved `scenario.toml` names
+/// the kind); returns their paths.
 pub fn plot_run(dir: &Path, relative_to: u32) -> anyhow::Result<Vec<PathBuf>> {
+    let scenario = Scenario::load(&dir.join("scenario.toml"))?;
     let t = read_trajectories(dir)?;
     let spath = dir.join("summary.json");
     let summary: serde_json::Value = if spath.exists() {
@@ -318,6 +514,12 @@ pub fn plot_run(dir: &Path, relative_to: u32) -> anyhow::Result<Vec<PathBuf>> {
             .collect();
         serde_json::json!({ "events": [], "per_step": per_step })
     };
-    let figures = satellite_figures(&t, &summary, relative_to)?;
+    let figures = match &scenario.task {
+        TaskSpec::Constellation { .. } => {
+            let r_ref = dyncoop_agent::kinds::satellites::reference_radius(&scenario);
+            satellite_figures(&t, &summary, relative_to, r_ref)?
+        }
+        TaskSpec::NarrowPath(np) => narrow_path_figures(&t, &summary, np)?,
+    };
     figures.iter().map(|f| draw(f, dir)).collect()
 }

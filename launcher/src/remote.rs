@@ -3,7 +3,7 @@
 use crate::multi::{read_run_id, REMOTE};
 use anyhow::{bail, Context};
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::{AgentId, Control, Message, Payload};
+use dyncoop_protocol::{AgentId, Control, Message, Payload, TopologyCause};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -48,7 +48,7 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
                 ..
             }) = m
             {
-                if cause == "command"
+                if cause == TopologyCause::Command
                     && agents
                         .iter()
                         .all(|a| !neighbours.iter().any(|(b, _)| b == a))

@@ -89,27 +89,31 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Plant<M, NX, NU> {
     }
 }
 
-/// The satellite plant of a scenario at its initial states, and its `trajectories.csv`.
-pub fn satellite_plant(
+/// The plant of `model` for a scenario at its initial states (the scenario's plant
+/// integrator, SI), and its `trajectories.csv`.
+pub fn plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
+    model: M,
     scenario: &dyncoop_protocol::Scenario,
-    setup: &dyncoop_agent::setup::SatelliteSetup,
     dir: &Path,
-) -> Result<(Plant<dyncoop_dynamics::Satellite, 4, 2>, TrajectoryWriter), PlantError> {
-    use dyncoop_dynamics::Satellite;
+) -> Result<(Plant<M, NX, NU>, TrajectoryWriter), PlantError> {
+    let integrator = match scenario.plant.integrator {
+        dyncoop_protocol::scenario::IntegratorKind::Rk4 => Integrator::Rk4,
+        dyncoop_protocol::scenario::IntegratorKind::Euler => Integrator::Euler,
+    };
     let plant = Plant::new(
-        setup.plant.model,
-        setup.plant.h,
-        setup.plant.integrator,
-        setup.plant.substeps,
+        model,
+        scenario.sampling_time,
+        integrator,
+        scenario.plant.substeps as usize,
         scenario
             .agents
             .iter()
-            .map(|a| (a.id, SVector::<f64, 4>::from_column_slice(&a.x0))),
+            .map(|a| (a.id, SVector::<f64, NX>::from_column_slice(&a.x0))),
     );
     let csv = TrajectoryWriter::create(
         &dir.join("trajectories.csv"),
-        &Satellite::STATE_NAMES,
-        &Satellite::INPUT_NAMES,
+        &M::STATE_NAMES,
+        &M::INPUT_NAMES,
     )?;
     Ok((plant, csv))
 }

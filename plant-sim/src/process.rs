@@ -3,11 +3,13 @@
 
 use crate::record::{record_step, AgentStep};
 use crate::{Plant, PlantError};
-use dyncoop_agent::process::agent_name;
-use dyncoop_agent::setup::SatelliteSetup;
-use dyncoop_dynamics::Satellite;
+use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Satellite};
+use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
-use dyncoop_protocol::{Actuation, AgentId, Control, Measurement, Message, Payload, Scenario};
+use dyncoop_protocol::scenario::ModelSpec;
+use dyncoop_protocol::{
+    Actuation, AgentId, Control, Measurement, Message, Payload, Scenario, TopologyCause,
+};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::io::Write;
@@ -59,6 +61,23 @@ pub fn run_plant(
     dir: &Path,
     steps: u32,
 ) -> Result<u32, PlantProcessError> {
+    match scenario.model {
+        ModelSpec::Satellite { mu, mass, .. } => {
+            run_plant_of(Satellite { mu, mass }, scenario, run, dir, steps)
+        }
+        ModelSpec::DoubleIntegrator { .. } => {
+            run_plant_of(DoubleIntegrator, scenario, run, dir, steps)
+        }
+    }
+}
+
+fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
+    model: M,
+    scenario: &Scenario,
+    run: u64,
+    dir: &Path,
+    steps: u32,
+) -> Result<u32, PlantProcessError> {
     let ns = RunNamespace::for_run(run);
     let mut ep = Endpoint::new(&ns, "plant")?;
     ep.connect("launcher")?;
@@ -66,8 +85,7 @@ pub fn run_plant(
     for &a in &ids {
         ep.connect(&agent_name(a))?;
     }
-    let setup = SatelliteSetup::from_scenario(scenario);
-    let (mut plant, mut csv) = crate::satellite_plant(scenario, &setup, dir)?;
+    let (mut plant, mut csv) = crate::plant_of(model, scenario, dir)?;
     let mut jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
     let msg =
         |step: u32, epoch: u32, payload: Payload| Message::control(run, 0, epoch, step, payload);
@@ -178,16 +196,22 @@ pub fn run_plant(
                 (
                     *a,
                     AgentStep {
-                        x: states[a],
-                        u: SVector::from_column_slice(&act.input),
+                        x: states[a].as_slice().to_vec(),
+                        u: act.input.clone(),
                         stats: act.stats,
                     },
                 )
             })
             .collect();
         let rec = record_step(t, wall, &contrib, &scenario.constraints);
-        let rows: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, (a.x, a.u))).collect();
-        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, a)| (*id, a.u)).collect();
+        let inputs: BTreeMap<AgentId, SVector<f64, NU>> = contrib
+            .iter()
+            .map(|(id, a)| (*id, SVector::from_column_slice(&a.u)))
+            .collect();
+        let rows: BTreeMap<_, _> = inputs
+            .iter()
+            .map(|(id, u)| (*id, (states[id], *u)))
+            .collect();
         csv.write_step(t, &rows)?;
         writeln!(
             jsonl,
@@ -205,13 +229,13 @@ pub fn run_plant(
 }
 
 /// Drain messages: actuations for `step` into `got`, topology changes applied when due.
-fn collect(
+fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     ep: &mut Endpoint,
     st: &mut State,
     in_progress: Option<u32>,
     step: u32,
     got: &mut BTreeMap<AgentId, (u32, Actuation)>,
-    plant: &mut Plant<Satellite, 4, 2>,
+    plant: &mut Plant<M, NX, NU>,
 ) -> Result<(), PlantProcessError> {
     for (peer, _, m) in ep.drain() {
         let m = match m {
@@ -231,8 +255,8 @@ fn collect(
             {
                 if peer != agent_name(m.header.sender) {
                     tracing::warn!(from = %peer, sender = m.header.sender, "dropping an actuation sent in another agent's name");
-                } else if a.input.len() != 2 || a.input.iter().any(|v| !v.is_finite()) {
-                    tracing::warn!(from = %peer, inputs = a.input.len(), "dropping an actuation that is not 2 finite inputs");
+                } else if a.input.len() != NU || a.input.iter().any(|v| !v.is_finite()) {
+                    tracing::warn!(from = %peer, inputs = a.input.len(), "dropping an actuation that is not {NU} finite inputs");
                 } else {
                     got.insert(m.header.sender, (m.header.epoch, a));
                 }
@@ -253,7 +277,7 @@ fn collect(
             epoch,
             from_step,
             ref neighbours,
-            ref cause,
+            cause,
         } = c
         else {
             continue;
@@ -265,7 +289,7 @@ fn collect(
             continue;
         }
         st.epoch = epoch;
-        if cause == "scripted" {
+        if cause == TopologyCause::Scripted {
             st.scripted_done.insert(from_step);
         }
         let live: BTreeSet<AgentId> = neighbours.iter().map(|(a, _)| *a).collect();

@@ -72,9 +72,9 @@ pub struct StepRecord {
 /// What one agent contributed to a step: state and applied input (SI) and its solver figures.
 pub struct AgentStep {
     /// State at the step.
-    pub x: nalgebra::SVector<f64, 4>,
+    pub x: Vec<f64>,
     /// Input applied during the step.
-    pub u: nalgebra::SVector<f64, 2>,
+    pub u: Vec<f64>,
     /// Solver figures.
     pub stats: dyncoop_protocol::StepStats,
 }

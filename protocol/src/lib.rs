@@ -7,6 +7,7 @@
 #![deny(missing_docs)]
 
 pub mod ipc;
+pub mod logging;
 pub mod messages;
 pub mod scenario;
 
@@ -15,3 +16,8 @@ pub use scenario::{Scenario, ScenarioError};
 
 /// Identifier of an agent (vehicle), starting from 1 as in the paper.
 pub type AgentId = u32;
+
+/// Endpoint (process) name of agent `id`.
+pub fn agent_name(id: AgentId) -> String {
+    format!("agent-{id}")
+}

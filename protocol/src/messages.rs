@@ -5,7 +5,7 @@ use crate::AgentId;
 use serde::{Deserialize, Serialize};
 
 /// Version of the message layout; a peer with another version is rejected on decode.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 
 /// Carried by every message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -108,6 +108,30 @@ pub struct Actuation {
     pub stats: StepStats,
 }
 
+/// Why a topology was announced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TopologyCause {
+    /// The initial topology (epoch 0): everyone is connected, start.
+    Start,
+    /// A scripted event of the scenario.
+    Scripted,
+    /// `launcher remove` on a live run.
+    Command,
+    /// An agent died or hung.
+    Failure,
+}
+
+impl std::fmt::Display for TopologyCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            TopologyCause::Start => "start",
+            TopologyCause::Scripted => "scripted",
+            TopologyCause::Command => "command",
+            TopologyCause::Failure => "failure",
+        })
+    }
+}
+
 /// Launcher → everyone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Control {
@@ -121,8 +145,8 @@ pub enum Control {
         from_step: u32,
         /// Live agents and their neighbours, ascending.
         neighbours: Vec<(AgentId, Vec<AgentId>)>,
-        /// Why: `"scripted"`, `"command"`, `"failure"`.
-        cause: String,
+        /// Why the topology changed.
+        cause: TopologyCause,
     },
     /// Stop after the current step.
     Shutdown,

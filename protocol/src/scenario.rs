@@ -86,7 +86,7 @@ pub struct Scenario {
 
 /// Vehicle model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ModelSpec {
     /// Planar satellite in polar coordinates, state `[r, θ, v_r, ω]`, input `[F_r, F_θ]`.
     Satellite {
@@ -101,6 +101,20 @@ pub enum ModelSpec {
         #[serde(default = "one")]
         substeps: u32,
     },
+    /// Planar double integrator, state `[p_x, p_y, v_x, v_y]`, input `[a_x, a_y]`. With
+    /// forward Euler over `h` (the authors' model) `p⁺ = p + h v`, `v⁺ = v + h u`.
+    DoubleIntegrator {
+        /// Prediction integrator.
+        #[serde(default = "euler")]
+        integrator: IntegratorKind,
+        /// Integrator sub-steps per sampling period in the prediction model.
+        #[serde(default = "one")]
+        substeps: u32,
+    },
+}
+
+fn euler() -> IntegratorKind {
+    IntegratorKind::Euler
 }
 
 fn one() -> u32 {
@@ -189,9 +203,9 @@ pub struct ConstraintSpec {
     pub input_max: Vec<f64>,
 }
 
-/// Cooperative task.
+/// Cooperative task; it also names the scenario kind (and the model it needs).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum TaskSpec {
     /// Satellite constellation: neighbours `i < j` keep `θ_j − θ_i = spacing`.
     /// The reference is the zero-thrust circular orbit of period `T·h`.
@@ -202,6 +216,43 @@ pub enum TaskSpec {
         #[serde(default = "half")]
         weight: f64,
     },
+    /// Narrow path (Section VI-A): agents swap places through a pathway between two walls
+    /// `(x/a)^e + (y ∓ b)^e ≥ 1`, avoiding each other. Every agent needs a `goal`.
+    NarrowPath(NarrowPathSpec),
+}
+
+/// Parameters of the narrow-path task (the authors' values in `scenarios/narrow_path.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NarrowPathSpec {
+    /// Half-length `a` of the walls along x, m.
+    pub wall_half_length: f64,
+    /// Offset `b` of the walls' centres from the x-axis on the predicted states, m.
+    pub wall_offset: f64,
+    /// The (smaller) offset on the reference output: its pathway is narrower, m.
+    pub reference_wall_offset: f64,
+    /// Even exponent `e` of the walls' superellipses.
+    pub wall_exponent: u32,
+    /// Least distance between two agents' predicted positions, m.
+    pub collision_distance: f64,
+    /// Least distance between two agents' reference outputs, m.
+    pub reference_collision_distance: f64,
+    /// `δ` of the Pseudo-Huber cost `a·δ²(√(1 + ‖y_T − goal‖²/δ²) − 1)`, m.
+    pub huber_delta: f64,
+    /// Its weight `a`, multiplied by each agent's `weight`.
+    pub weight: f64,
+    /// Lower bounds of the reference states `x_T` (tighter than the states').
+    pub reference_state_min: Vec<f64>,
+    /// Upper bounds of the reference states.
+    pub reference_state_max: Vec<f64>,
+    /// Lower bounds of the reference inputs `u_T`.
+    pub reference_input_min: Vec<f64>,
+    /// Upper bounds of the reference inputs.
+    pub reference_input_max: Vec<f64>,
+    /// Lower bounds of the reference output `y_T` (the position).
+    pub reference_output_min: Vec<f64>,
+    /// Upper bounds of the reference output.
+    pub reference_output_max: Vec<f64>,
 }
 
 fn half() -> f64 {
@@ -216,6 +267,12 @@ pub struct AgentSpec {
     pub id: AgentId,
     /// Initial state, SI.
     pub x0: Vec<f64>,
+    /// Where the agent's task takes it (narrow path: the position it must reach), SI.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<Vec<f64>>,
+    /// Factor on the task's cooperation weight for this agent (narrow path; default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight: Option<f64>,
 }
 
 /// A scripted event at a step boundary.
@@ -261,13 +318,37 @@ impl ModelSpec {
     /// Number of states.
     pub fn nx(&self) -> usize {
         match self {
-            ModelSpec::Satellite { .. } => 4,
+            ModelSpec::Satellite { .. } | ModelSpec::DoubleIntegrator { .. } => 4,
         }
     }
     /// Number of inputs.
     pub fn nu(&self) -> usize {
         match self {
-            ModelSpec::Satellite { .. } => 2,
+            ModelSpec::Satellite { .. } | ModelSpec::DoubleIntegrator { .. } => 2,
+        }
+    }
+    /// The model's name in scenario files.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ModelSpec::Satellite { .. } => "satellite",
+            ModelSpec::DoubleIntegrator { .. } => "double_integrator",
+        }
+    }
+}
+
+impl TaskSpec {
+    /// The task's name in scenario files.
+    pub fn name(&self) -> &'static str {
+        match self {
+            TaskSpec::Constellation { .. } => "constellation",
+            TaskSpec::NarrowPath(_) => "narrow_path",
+        }
+    }
+    /// The model the task is defined for.
+    pub fn model_name(&self) -> &'static str {
+        match self {
+            TaskSpec::Constellation { .. } => "satellite",
+            TaskSpec::NarrowPath(_) => "double_integrator",
         }
     }
 }
@@ -330,6 +411,20 @@ impl Scenario {
                 positive(*mass, "model.mass", &bad)?;
                 count((*substeps).into(), MAX_SUBSTEPS, "model.substeps", &bad)?;
             }
+            ModelSpec::DoubleIntegrator { substeps, .. } => {
+                count((*substeps).into(), MAX_SUBSTEPS, "model.substeps", &bad)?;
+            }
+        }
+        if self.model.name() != self.task.model_name() {
+            return Err(bad(
+                "model.kind",
+                format!(
+                    "the {} task needs model kind \"{}\", got \"{}\"",
+                    self.task.name(),
+                    self.task.model_name(),
+                    self.model.name()
+                ),
+            ));
         }
         count(
             self.plant.substeps.into(),
@@ -416,6 +511,7 @@ impl Scenario {
                     return Err(bad("mpc.period", format!("T = {} exceeds the horizon N = {}: the constellation needs N ≥ T so that the prediction tracks every point of the periodic reference", m.period, m.horizon)));
                 }
             }
+            TaskSpec::NarrowPath(np) => np.validate(nx, nu, &bad)?,
         }
         if self.agents.is_empty() {
             return Err(bad("agents", "at least one agent is needed".into()));
@@ -438,6 +534,7 @@ impl Scenario {
             if a.x0.iter().any(|v| !v.is_finite()) {
                 return Err(bad(&format!("agents[{k}].x0"), "must be finite".into()));
             }
+            self.validate_agent_task(k, a, &bad)?;
             for i in 0..nx {
                 if a.x0[i] < c.state_min[i] || a.x0[i] > c.state_max[i] {
                     return Err(bad(
@@ -512,6 +609,49 @@ impl Scenario {
         Ok(())
     }
 
+    /// An agent's task parameters (`goal`, `weight`): required by the narrow path,
+    /// meaningless (so rejected) elsewhere.
+    fn validate_agent_task<E>(
+        &self,
+        k: usize,
+        a: &AgentSpec,
+        bad: &impl Fn(&str, String) -> E,
+    ) -> Result<(), E> {
+        match &self.task {
+            TaskSpec::NarrowPath(_) => {
+                let Some(goal) = &a.goal else {
+                    return Err(bad(
+                        &format!("agents[{k}].goal"),
+                        "the narrow path needs every agent's goal position [x, y]".into(),
+                    ));
+                };
+                dim(goal, 2, &format!("agents[{k}].goal"), bad)?;
+                if goal.iter().any(|v| !v.is_finite()) {
+                    return Err(bad(&format!("agents[{k}].goal"), "must be finite".into()));
+                }
+                if let Some(w) = a.weight {
+                    if !(w.is_finite() && w >= 0.0) {
+                        return Err(bad(
+                            &format!("agents[{k}].weight"),
+                            format!("must be finite and ≥ 0, got {w}"),
+                        ));
+                    }
+                }
+            }
+            TaskSpec::Constellation { .. } => {
+                for (field, set) in [("goal", a.goal.is_some()), ("weight", a.weight.is_some())] {
+                    if set {
+                        return Err(bad(
+                            &format!("agents[{k}].{field}"),
+                            "the constellation task has no per-agent goal or weight".into(),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Agent ids in file order.
     pub fn agent_ids(&self) -> Vec<AgentId> {
         self.agents.iter().map(|a| a.id).collect()
@@ -550,6 +690,75 @@ impl Scenario {
             out.push((a, nbrs.into_iter().collect()));
         }
         out
+    }
+}
+
+impl NarrowPathSpec {
+    fn validate<E>(&self, nx: usize, nu: usize, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+        positive(self.wall_half_length, "task.wall_half_length", bad)?;
+        positive(self.wall_offset, "task.wall_offset", bad)?;
+        positive(
+            self.reference_wall_offset,
+            "task.reference_wall_offset",
+            bad,
+        )?;
+        if self.wall_exponent < 2
+            || !self.wall_exponent.is_multiple_of(2)
+            || self.wall_exponent > 64
+        {
+            return Err(bad(
+                "task.wall_exponent",
+                format!(
+                    "must be an even number from 2 to 64, got {}",
+                    self.wall_exponent
+                ),
+            ));
+        }
+        positive(self.collision_distance, "task.collision_distance", bad)?;
+        positive(
+            self.reference_collision_distance,
+            "task.reference_collision_distance",
+            bad,
+        )?;
+        positive(self.huber_delta, "task.huber_delta", bad)?;
+        if !(self.weight.is_finite() && self.weight >= 0.0) {
+            return Err(bad(
+                "task.weight",
+                format!("must be finite and ≥ 0, got {}", self.weight),
+            ));
+        }
+        for (lo, hi, n, name) in [
+            (
+                &self.reference_state_min,
+                &self.reference_state_max,
+                nx,
+                "task.reference_state",
+            ),
+            (
+                &self.reference_input_min,
+                &self.reference_input_max,
+                nu,
+                "task.reference_input",
+            ),
+            (
+                &self.reference_output_min,
+                &self.reference_output_max,
+                2,
+                "task.reference_output",
+            ),
+        ] {
+            dim(lo, n, &format!("{name}_min"), bad)?;
+            dim(hi, n, &format!("{name}_max"), bad)?;
+            for k in 0..n {
+                if lo[k].is_nan() || hi[k].is_nan() || lo[k] > hi[k] {
+                    return Err(bad(
+                        &format!("{name}_max"),
+                        format!("entry {k}: bound interval [{}, {}] is empty", lo[k], hi[k]),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 }
 

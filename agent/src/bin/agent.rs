@@ -25,7 +25,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
-    dyncoop_agent::logging::init_json(&a.log)
+    dyncoop_protocol::logging::init_json(&a.log)
         .map_err(|e| anyhow::anyhow!("cannot open log {}: {e}", a.log.display()))?;
     let s = Scenario::load(&a.scenario)?;
     if let Err(e) = dyncoop_agent::process::run_agent(&s, a.id, a.run) {

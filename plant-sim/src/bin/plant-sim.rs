@@ -23,7 +23,7 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let log = a.run_dir.join("plant.log");
-    dyncoop_agent::logging::init_json(&log)
+    dyncoop_protocol::logging::init_json(&log)
         .map_err(|e| anyhow::anyhow!("cannot open log {}: {e}", log.display()))?;
     let s = Scenario::load(&a.run_dir.join("scenario.toml"))?;
     match dyncoop_plant_sim::process::run_plant(&s, a.run, &a.run_dir, a.steps) {

@@ -1,0 +1,149 @@
+//! Scenario kinds. A kind is one module: how its scenario maps onto the model, the local
+//! problem's specification and the cooperation task (objective and constraints). The
+//! runtimes are generic over the model; [`with_kind`] is the one place that picks the kind
+//! of a scenario, and every binary calls it once.
+
+pub mod narrow_path;
+pub mod satellites;
+
+use crate::problem::{CooperationObjective, MpcSpec};
+use crate::solver::{AgentSolver, SolverSettings};
+use dyncoop_dynamics::{Dynamics, Integrator, Sampled};
+use dyncoop_protocol::scenario::{IntegratorKind, Scenario, TaskSpec};
+use nalgebra::SVector;
+use std::collections::BTreeSet;
+use std::sync::Arc;
+
+/// A model the runtimes can run: dynamics that can be shared between threads.
+pub trait Model<const NX: usize, const NU: usize>:
+    Dynamics<NX, NU> + Clone + Send + Sync + 'static
+{
+}
+impl<M, const NX: usize, const NU: usize> Model<NX, NU> for M where
+    M: Dynamics<NX, NU> + Clone + Send + Sync + 'static
+{
+}
+
+/// What a scenario kind gives the solver, in the solver's internal units.
+#[derive(Clone)]
+pub struct Setup<M, const NX: usize, const NU: usize> {
+    /// The kind's name (`satellites`, `narrow_path`).
+    pub kind: &'static str,
+    /// The agents' prediction model (internal units).
+    pub model: Sampled<M, NX, NU>,
+    /// Local problem specification (internal units).
+    pub spec: MpcSpec<NX, NU>,
+    /// The cooperation task.
+    pub task: Arc<dyn CooperationObjective>,
+    /// Iteration scheme.
+    pub settings: SolverSettings,
+}
+
+/// Code to run with a scenario's kind, compiled once per kind.
+pub trait WithKind {
+    /// What the code returns.
+    type Output;
+    /// Run with the kind's setup.
+    fn run<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+        self,
+        setup: Setup<M, NX, NU>,
+    ) -> Self::Output;
+}
+
+/// Run `w` with the setup of `s`'s kind (validated scenarios only).
+pub fn with_kind<W: WithKind>(s: &Scenario, w: W) -> W::Output {
+    match &s.task {
+        TaskSpec::Constellation { .. } => w.run(satellites::setup(s)),
+        TaskSpec::NarrowPath(_) => w.run(narrow_path::setup(s)),
+    }
+}
+
+/// Map the scenario's integrator onto the dynamics crate's.
+pub fn integrator(k: IntegratorKind) -> Integrator {
+    match k {
+        IntegratorKind::Rk4 => Integrator::Rk4,
+        IntegratorKind::Euler => Integrator::Euler,
+    }
+}
+
+/// The iteration scheme of a scenario.
+pub fn settings(s: &Scenario) -> SolverSettings {
+    SolverSettings {
+        sqp_iterations: s.mpc.sqp_iterations as usize,
+        admm_iterations: s.mpc.admm_iterations as usize,
+        rho: s.mpc.admm_penalty,
+        backend: s.mpc.qp_backend,
+    }
+}
+
+impl<M: Model<NX, NU>, const NX: usize, const NU: usize> Setup<M, NX, NU> {
+    /// One solver per agent of the scenario (file order), in its initial topology.
+    pub fn solvers(&self, s: &Scenario, run: u64) -> Vec<AgentSolver<M, NX, NU>> {
+        let alive: BTreeSet<_> = s.agent_ids().into_iter().collect();
+        let topo = s.topology(&alive);
+        s.agents
+            .iter()
+            .map(|a| self.solver(a.id, run, &topo))
+            .collect()
+    }
+
+    /// The solver of agent `id` in topology `topo`.
+    pub fn solver(
+        &self,
+        id: dyncoop_protocol::AgentId,
+        run: u64,
+        topo: &[(dyncoop_protocol::AgentId, Vec<dyncoop_protocol::AgentId>)],
+    ) -> AgentSolver<M, NX, NU> {
+        AgentSolver::new(
+            id,
+            run,
+            self.model.clone(),
+            self.spec.clone(),
+            self.task.clone(),
+            self.settings,
+            topo,
+        )
+    }
+
+    /// The agents' initial states in the solver's units (file order).
+    pub fn initial_states(&self, s: &Scenario) -> Vec<SVector<f64, NX>> {
+        s.agents
+            .iter()
+            .map(|a| {
+                self.model
+                    .scaling
+                    .state_from_si(&SVector::from_column_slice(&a.x0))
+            })
+            .collect()
+    }
+}
+
+/// Every agent's candidate for the coming step with its copies set to the owners'
+/// candidate blocks — what the plan exchange produces (for the oracle, tests, benchmarks).
+pub fn synced_candidates<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    solvers: &[AgentSolver<M, NX, NU>],
+    x0: &[SVector<f64, NX>],
+) -> Vec<Vec<f64>> {
+    let mut cands: Vec<Vec<f64>> = solvers
+        .iter()
+        .zip(x0)
+        .map(|(v, x)| v.candidate(x))
+        .collect();
+    for i in 0..solvers.len() {
+        let lay = solvers[i].layout().clone();
+        for &(j, start) in &lay.copies {
+            let o = solvers
+                .iter()
+                .position(|v| v.id() == j)
+                .expect("neighbour in the team");
+            let src: Vec<f64> = solvers[o]
+                .layout()
+                .own_shared()
+                .into_iter()
+                .flat_map(|r| cands[o][r].to_vec())
+                .collect();
+            cands[i][start..start + lay.copy_len()].copy_from_slice(&src);
+        }
+    }
+    cands
+}
