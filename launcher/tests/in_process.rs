@@ -65,12 +65,12 @@ fn check_run(s: &Scenario, steps: u32) {
     check_figures(&dir, s);
 }
 
-/// The figures are in the run folder, and `plot_run` redraws them from the CSV and the
-/// summary alone, one series per agent.
+/// The figures are in the run folder, and `plot_run` redraws them from the CSV, the
+/// summary and the resolved scenario alone, one series per agent.
 fn check_figures(dir: &Path, s: &Scenario) {
     let only = dir.join("replot");
     std::fs::create_dir_all(&only).unwrap();
-    for f in ["trajectories.csv", "summary.json"] {
+    for f in ["trajectories.csv", "summary.json", "scenario.toml"] {
         std::fs::copy(dir.join(f), only.join(f)).unwrap();
     }
     let files = dyncoop_launcher::plot::plot_run(&only, 3).unwrap();
