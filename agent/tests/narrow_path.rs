@@ -104,3 +104,81 @@ fn admm_matches_centralized_with_coupling_constraints_works() {
         );
     }
 }
+
+/// The wall function `(x/a)^e + (y − c)^e`, at least 1 outside the wall centred at `(0, c)`.
+fn wall(p: &[f64], c: f64) -> f64 {
+    (p[0] / 12.0).powi(8) + (p[1] - c).powi(8)
+}
+
+/// The short variant (the agents meet in the pathway and push each other sideways): every agent's
+/// predicted positions x(1..N) stay out of both walls and at least the collision distance
+/// from the other agent's own prediction. The rows hold on the linearizations; what the
+/// SQP leaves on the nonlinear rows after its L = 30 iterations is below 1e-6 (wall
+/// function, of order one) and 1e-6 m (distance), the bounds used.
+#[test]
+fn predictions_respect_walls_and_distance_works() {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../scenarios/narrow_path_short.toml"
+    ))
+    .unwrap();
+    let s = Scenario::parse(&text, "narrow_path_short.toml").unwrap();
+    let setup = narrow_path::setup(&s);
+    let mut team = Team::new(setup.solvers(&s, 1), Duration::from_secs(120));
+    let mut x: Vec<_> = setup.initial_states(&s);
+    let (mut min_wall, mut min_dist) = (f64::INFINITY, f64::INFINITY);
+    for t in 0..s.steps {
+        let reports = team.step(t, &x).unwrap();
+        let lay = team_layout_x(&setup, &s);
+        let preds: Vec<Vec<[f64; 2]>> = reports
+            .iter()
+            .map(|r| {
+                (1..=lay.0)
+                    .map(|k| {
+                        let i = lay.1 + (k - 1) * 4;
+                        [r.w[i], r.w[i + 1]]
+                    })
+                    .collect()
+            })
+            .collect();
+        for p in preds.iter().flatten() {
+            min_wall = min_wall.min(wall(p, 1.2)).min(wall(p, -1.2));
+        }
+        for k in 0..lay.0 {
+            let (a, b) = (preds[0][k], preds[1][k]);
+            min_dist = min_dist.min((a[0] - b[0]).hypot(a[1] - b[1]));
+        }
+        for (xi, r) in x.iter_mut().zip(&reports) {
+            *xi = setup
+                .model
+                .step(xi, &nalgebra::SVector::from_column_slice(&r.u0));
+        }
+    }
+    eprintln!("predictions: smallest wall function {min_wall}, smallest distance {min_dist}");
+    assert!(
+        min_wall >= 1.0 - 1e-6,
+        "a prediction enters a wall: {min_wall}"
+    );
+    assert!(
+        min_dist >= 0.5 - 1e-6,
+        "predictions closer than 0.5 m: {min_dist}"
+    );
+    // The constraints bind: the agents really are in contact.
+    assert!(
+        min_dist < 0.51,
+        "the test must reach the collision distance: {min_dist}"
+    );
+}
+
+/// Horizon and first index of x(1) of an agent's layout.
+fn team_layout_x(
+    setup: &dyncoop_agent::kinds::Setup<DoubleIntegrator, 4, 2>,
+    s: &Scenario,
+) -> (usize, usize) {
+    let sv = setup.solver(
+        s.agents[0].id,
+        1,
+        &s.topology(&s.agent_ids().into_iter().collect()),
+    );
+    (sv.layout().horizon, sv.layout().x(1))
+}

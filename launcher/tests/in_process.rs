@@ -113,3 +113,57 @@ fn short_run_in_process_works() {
 fn satellites_20_steps_in_process_works() {
     check_run(&scenario("satellites.toml"), 20);
 }
+
+/// The narrow path's short variant: a row per agent per step, inputs and speeds within
+/// their bounds, the agents never closer than the collision distance (to 1e-6 m: what the
+/// SQP leaves on the nonlinear row after L = 30 iterations is ~1e-8 m), and its figures.
+#[test]
+fn narrow_path_short_in_process_works() {
+    let s = scenario("narrow_path_short.toml");
+    let dir = tempdir(&s.name);
+    let (summary, _) = run_in_process(
+        &s,
+        &RunOptions {
+            steps: None,
+            out: Some(dir.clone()),
+            progress: false,
+        },
+    )
+    .unwrap();
+    assert_eq!(summary.steps_done, s.steps);
+    assert_eq!(summary.qp_fallbacks, 0);
+    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next().unwrap(), "step,agent,p_x,p_y,v_x,v_y,a_x,a_y");
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 2 * s.steps as usize);
+    let mut min_dist = f64::INFINITY;
+    for pair in rows.chunks(2) {
+        assert_eq!(pair[0][0], pair[1][0], "rows of one step are adjacent");
+        min_dist = min_dist.min((pair[0][2] - pair[1][2]).hypot(pair[0][3] - pair[1][3]));
+        for r in pair {
+            assert!(
+                r[6].abs() <= 0.25 && r[7].abs() <= 0.25,
+                "input out of bounds: {r:?}"
+            );
+            assert!(
+                r[4].abs() <= 1.0 + 1e-9 && r[5].abs() <= 1.0 + 1e-9,
+                "speed: {r:?}"
+            );
+        }
+    }
+    assert!(min_dist >= 0.5 - 1e-6, "agents {min_dist} m apart");
+    assert!(
+        min_dist < 0.51,
+        "the agents must meet in this test: {min_dist}"
+    );
+    for name in ["paths.svg", "distance.svg", "cost.svg"] {
+        assert!(dir.join(name).exists(), "{name} missing");
+    }
+    let paths = std::fs::read_to_string(dir.join("paths.svg")).unwrap();
+    for label in ["agent 1", "agent 2", "wall"] {
+        assert!(paths.contains(label), "paths.svg has no {label}");
+    }
+}

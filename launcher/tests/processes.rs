@@ -147,19 +147,22 @@ fn assert_survivors(dir: &Path, survivors: &[u32], steps: usize) {
     }
 }
 
-/// Nobody waited past the light scenario's 10 s deadline: every step took less.
-fn assert_no_step_waited_out(dir: &Path) {
-    let s = summary(dir);
-    let worst = s["per_step"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| r["wall_time_s"].as_f64().unwrap())
-        .fold(0.0, f64::max);
-    assert!(
-        worst < 10.0,
-        "a step took {worst} s, past the 10 s deadline: {s}"
-    );
+/// No survivor's wait for a neighbour ran into the deadline: a survivor whose wait
+/// expires abandons its step and logs it ("step abandoned"); one that learns of the
+/// failure from the launcher's new topology does not. (A structural check, not a timed
+/// one: how long steps take is a benchmark figure.)
+fn assert_no_step_waited_out(dir: &Path, survivors: &[u32]) {
+    for a in survivors {
+        let log = std::fs::read_to_string(dir.join(format!("agent-{a}.log"))).unwrap();
+        assert!(
+            !log.contains("step abandoned"),
+            "agent {a} waited out its deadline: {}",
+            log.lines()
+                .filter(|l| l.contains("step abandoned"))
+                .collect::<Vec<_>>()
+                .join("\n")
+        );
+    }
 }
 
 #[test]
@@ -209,7 +212,7 @@ fn sigkill_of_an_agent_is_survived_works() {
         .iter()
         .filter(|(_, a)| *a == 3)
         .all(|(st, _)| *st < failed_at + 1));
-    assert_no_step_waited_out(&out);
+    assert_no_step_waited_out(&out, &[1, 2, 4, 5]);
 }
 
 #[test]
@@ -325,6 +328,30 @@ fn satellites_short_file_is_bit_identical_works() {
     );
 }
 
+/// The narrow path's short variant (two agents sharing their predicted states, coupling
+/// rows) as processes is bit-identical to the in-process run; then a kill -9 of agent 2
+/// leaves agent 1 to finish alone, with no copies and no coupling rows.
+#[test]
+fn narrow_path_processes_match_in_process_and_survive_a_kill_works() {
+    let dir = std::env::temp_dir().join(format!("dyncoop-proc-np-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = root().join("scenarios/narrow_path_short.toml");
+    run(&file, &dir.join("mp"), &[]);
+    run(&file, &dir.join("ip"), &["--in-process"]);
+    assert!(
+        std::fs::read(dir.join("mp/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("ip/trajectories.csv")).unwrap(),
+        "multi-process and in-process narrow-path trajectories differ"
+    );
+    let out = dir.join("kill");
+    let mut child = run_cmd(&file, &out).spawn().unwrap();
+    wait_for_steps(&out, 2 * 4, &mut child);
+    signal(&out, "agent-2", "-9");
+    let status = wait(child, "narrow path with a killed agent");
+    assert!(status.success(), "{}", summary(&out));
+    assert_survivors(&out, &[1], 15);
+}
+
 /// A local process that finds the run's services and speaks on them in others' names:
 /// a second publisher on the plant's service sends malformed measurements and an
 /// actuation in agent 1's name; one on agent 2's service sends Shutdown to everyone and a
@@ -415,7 +442,7 @@ fn kill_during_a_pending_removal_is_survived_works() {
     let s = summary(&out);
     assert_eq!(s["steps_done"], 12, "{s}");
     assert_survivors(&out, &[1, 3, 4, 5], 12);
-    assert_no_step_waited_out(&out);
+    assert_no_step_waited_out(&out, &[1, 3, 4, 5]);
 }
 
 /// An agent that stops (SIGSTOP) without exiting is declared hung after half the
@@ -438,7 +465,7 @@ fn a_hung_agent_is_killed_and_survived_works() {
         "{s}"
     );
     assert_survivors(&out, &[1, 2, 4, 5], 10);
-    assert_no_step_waited_out(&out);
+    assert_no_step_waited_out(&out, &[1, 2, 4, 5]);
 }
 
 /// Ctrl-C reaches the whole process group: the run ends as interrupted, with no agent
