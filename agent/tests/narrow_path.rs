@@ -144,8 +144,7 @@ fn predictions_respect_walls_and_distance_works() {
         for p in preds.iter().flatten() {
             min_wall = min_wall.min(wall(p, 1.2)).min(wall(p, -1.2));
         }
-        for k in 0..lay.0 {
-            let (a, b) = (preds[0][k], preds[1][k]);
+        for (a, b) in preds[0].iter().zip(&preds[1]) {
             min_dist = min_dist.min((a[0] - b[0]).hypot(a[1] - b[1]));
         }
         for (xi, r) in x.iter_mut().zip(&reports) {
