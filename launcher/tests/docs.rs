@@ -36,11 +36,19 @@ fn toml_paths(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
 #[test]
 fn scenario_reference_documents_every_field_works() {
     let doc = std::fs::read_to_string(root().join("docs/scenario.md")).unwrap();
-    let s = Scenario::load(&root().join("scenarios/satellites.toml")).unwrap();
-    let v: toml::Value = toml::from_str(&s.to_toml()).unwrap();
+    // Every kind's fields: walk each scenario of scenarios/ (one per kind at least).
     let mut paths = Vec::new();
-    toml_paths("", &v, &mut paths);
-    assert!(paths.len() > 25, "walked {paths:?}");
+    for e in std::fs::read_dir(root().join("scenarios")).unwrap() {
+        let f = e.unwrap().path();
+        if f.extension().is_some_and(|x| x == "toml") {
+            let s = Scenario::load(&f).unwrap();
+            let v: toml::Value = toml::from_str(&s.to_toml()).unwrap();
+            toml_paths("", &v, &mut paths);
+        }
+    }
+    paths.sort();
+    paths.dedup();
+    assert!(paths.len() > 40, "walked {paths:?}");
     let missing: Vec<_> = paths
         .iter()
         .filter(|p| !doc.contains(&format!("`{p}`")))
