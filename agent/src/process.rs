@@ -421,12 +421,6 @@ fn solve<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         Ok(r) => {
             let act = Actuation {
                 input: solver.input_to_si(&r.u0),
-                predicted_states: r.w
-                    [solver.layout().x(1)..solver.layout().x(solver.layout().horizon) + NX]
-                    .to_vec(),
-                cooperation_output: r.w
-                    [solver.layout().yt()..solver.layout().yt() + solver.layout().y_len()]
-                    .to_vec(),
                 stats: r.stats(),
             };
             tr.send_to(

@@ -223,11 +223,6 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         &self.layout
     }
 
-    /// Problem specification.
-    pub fn spec(&self) -> &MpcSpec<NX, NU> {
-        &self.spec
-    }
-
     /// Adopt a new topology from the next step on (a step boundary).
     ///
     /// Copies of departed neighbours are dropped, the cooperation objective is re-formed on

@@ -60,13 +60,6 @@ impl Triplets {
         }
     }
 
-    /// Remove all entries, keeping the allocation.
-    pub fn clear(&mut self) {
-        self.i.clear();
-        self.j.clear();
-        self.v.clear();
-    }
-
     /// Append all entries of `other`, shifted by `(di, dj)`.
     pub fn extend_shifted(&mut self, other: &Triplets, di: usize, dj: usize) {
         for k in 0..other.v.len() {
@@ -117,13 +110,6 @@ impl Triplets {
             out_colptr[c + 1] = out_row.len();
         }
         CscMatrix::new(self.rows, self.cols, out_colptr, out_row, out_val)
-    }
-
-    /// `y += A x` (as if the full matrix were stored as given).
-    pub fn mul_add(&self, x: &[f64], y: &mut [f64]) {
-        for k in 0..self.v.len() {
-            y[self.i[k]] += self.v[k] * x[self.j[k]];
-        }
     }
 
     /// `y += A x` where only the upper triangle of a symmetric A is stored.

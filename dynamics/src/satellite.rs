@@ -38,11 +38,6 @@ impl Satellite {
     pub fn circular_rate(&self, r: f64) -> f64 {
         (self.mu / (r * r * r)).sqrt()
     }
-
-    /// The cooperation output `y = θ`.
-    pub fn output<T: Scalar>(x: &SVector<T, 4>) -> T {
-        x[1]
-    }
 }
 
 impl Dynamics<4, 2> for Satellite {

@@ -42,11 +42,6 @@ impl<const NX: usize, const NU: usize> Scaling<NX, NU> {
     pub fn input_to_si<T: Scalar>(&self, us: &SVector<T, NU>) -> SVector<T, NU> {
         SVector::from_fn(|i, _| us[i] * self.u_scale[i])
     }
-
-    /// Internal input from SI input.
-    pub fn input_from_si<T: Scalar>(&self, u: &SVector<T, NU>) -> SVector<T, NU> {
-        SVector::from_fn(|i, _| u[i] * (1.0 / self.u_scale[i]))
-    }
 }
 
 /// A sampled model in internal coordinates: `x_s⁺ = F_s(x_s, u_s)`.

@@ -411,14 +411,12 @@ fn supervise_inner(
                     }
                     latest = m.header.step;
                 }
-                Payload::Finished { steps, error } if peer == "plant" => {
-                    finished = Some((steps, error))
-                }
+                Payload::Finished { error } if peer == "plant" => finished = Some(error),
                 Payload::RemoveRequest { agents } if peer == REMOTE => requests.push(agents),
                 _ => {}
             }
         }
-        if let Some((_, error)) = finished {
+        if let Some(error) = finished {
             let last = tail.latest();
             progress.step(
                 steps,

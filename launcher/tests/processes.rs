@@ -381,8 +381,6 @@ fn hostile_messages_are_dropped_works() {
     fake_agent.connect("plant").unwrap();
     let act = |input: Vec<f64>| Actuation {
         input,
-        predicted_states: Vec::new(),
-        cooperation_output: Vec::new(),
         stats: Default::default(),
     };
     // Attack every step until the run ends, with the steps under way and next.

@@ -222,7 +222,7 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         plant.step(t, &inputs)?;
     }
     ep.send(
-        &msg(steps, st.epoch, Payload::Finished { steps, error: None }),
+        &msg(steps, st.epoch, Payload::Finished { error: None }),
         &["launcher"],
     )?;
     Ok(steps)

@@ -95,15 +95,12 @@ pub struct StepStats {
     pub linearize_time: f64,
 }
 
-/// Agent → plant: the input to apply now (SI), with the plan it belongs to.
+/// Agent → plant: the input to apply now (SI). (The plan it belongs to travels to the
+/// neighbours as a [`Plan`]; the plant needs only the input.)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Actuation {
     /// Input `u_i(0)`, SI.
     pub input: Vec<f64>,
-    /// Predicted states `x(1..N)` (solver units).
-    pub predicted_states: Vec<f64>,
-    /// Cooperation output `y_T` (solver units).
-    pub cooperation_output: Vec<f64>,
     /// Solver figures of the step.
     pub stats: StepStats,
 }
@@ -169,10 +166,8 @@ pub enum Payload {
     Control(Control),
     /// A process is connected and ready (to the launcher).
     Ready,
-    /// The plant finished the run after this many steps (to the launcher).
+    /// The plant finished the run (to the launcher); the steps are in its records.
     Finished {
-        /// Steps completed.
-        steps: u32,
         /// Why it ended early, if it did.
         error: Option<String>,
     },
