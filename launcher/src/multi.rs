@@ -268,22 +268,68 @@ fn supervise_inner(
     summary: &mut Summary,
     children: &mut BTreeMap<String, Child>,
 ) -> anyhow::Result<()> {
-    let Ctx {
-        s,
-        dir,
-        steps,
-        run,
-        ns,
-        opts,
-        stop,
-    } = *ctx;
-    let bins = bin_dir()?;
-    let mut ep = Endpoint::new(ns, "launcher")?;
+    let s = ctx.s;
+    let mut ep = Endpoint::new(ctx.ns, "launcher")?;
     ep.connect("plant")?;
     ep.connect(REMOTE)?;
     for a in s.agent_ids() {
         ep.connect(&agent_name(a))?;
     }
+    spawn_children(ctx, children)?;
+    let mut l = Launch {
+        ep,
+        run: ctx.run,
+        epoch: 0,
+        alive: s.agent_ids().into_iter().collect(),
+    };
+    ready_barrier(ctx, &mut l, children)?;
+    let all = s.agent_ids();
+    l.broadcast(
+        0,
+        Control::Topology {
+            epoch: 0,
+            from_step: 0,
+            neighbours: s.topology(&l.alive),
+            cause: TopologyCause::Start,
+        },
+        &all,
+    )?;
+    let mut sup = Supervisor {
+        ctx: *ctx,
+        l,
+        all: all.clone(),
+        summary,
+        children,
+        latest: 0,
+        announced: BTreeSet::new(),
+        removed_by_us: BTreeMap::new(),
+        last_heard: all.iter().map(|&a| (a, Instant::now())).collect(),
+        hung: BTreeSet::new(),
+        silence: Duration::from_secs_f64(s.runtime.deadline_s / 2.0),
+        progress: crate::progress::Progress::new(ctx.steps, ctx.opts.progress),
+        tail: Tail::new(ctx.dir.join("steps.jsonl")),
+    };
+    loop {
+        if ctx.stop.load(Ordering::SeqCst) {
+            sup.l.broadcast(sup.latest, Control::Shutdown, &sup.all)?;
+            bail!("interrupted by the user at step {}", sup.latest);
+        }
+        let inbox = sup.drain();
+        if let Some(error) = inbox.finished {
+            return sup.finish(error);
+        }
+        sup.announce_scripted_events()?;
+        sup.handle_remove_requests(inbox.requests)?;
+        sup.kill_hung();
+        sup.reap()?;
+        sup.l.ep.wait(Duration::from_millis(100));
+    }
+}
+
+/// Start the plant and one process per agent; their pids go to `pids.json`.
+fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyhow::Result<()> {
+    let (dir, run) = (ctx.dir, ctx.run);
+    let bins = bin_dir()?;
     let scenario_path = dir.join("scenario.toml");
     children.insert(
         "plant".into(),
@@ -296,12 +342,12 @@ fn supervise_inner(
                 "--run".into(),
                 run.to_string(),
                 "--steps".into(),
-                steps.to_string(),
+                ctx.steps.to_string(),
             ],
             "plant",
         )?,
     );
-    for a in s.agent_ids() {
+    for a in ctx.s.agent_ids() {
         let args = vec![
             "--scenario".into(),
             scenario_path.display().to_string(),
@@ -320,15 +366,18 @@ fn supervise_inner(
     // For tools and tests that need to signal a process of the run.
     let pids: BTreeMap<&String, u32> = children.iter().map(|(n, c)| (n, c.id())).collect();
     std::fs::write(dir.join("pids.json"), serde_json::to_string_pretty(&pids)?)?;
-    let mut l = Launch {
-        ep,
-        run,
-        epoch: 0,
-        alive: s.agent_ids().into_iter().collect(),
-    };
-    // Ready barrier: every process connected before anyone sends.
+    Ok(())
+}
+
+/// Every process connected before anyone sends.
+fn ready_barrier(
+    ctx: &Ctx<'_>,
+    l: &mut Launch,
+    children: &mut BTreeMap<String, Child>,
+) -> anyhow::Result<()> {
     let mut ready: BTreeSet<String> = BTreeSet::new();
-    let until = Instant::now() + Duration::from_secs_f64(s.runtime.deadline_s);
+    let deadline_s = ctx.s.runtime.deadline_s;
+    let until = Instant::now() + Duration::from_secs_f64(deadline_s);
     while ready.len() < children.len() {
         for (peer, _, m) in l.ep.drain() {
             if let Ok(Message {
@@ -343,14 +392,13 @@ fn supervise_inner(
             if let Ok(Some(status)) = c.try_wait() {
                 bail!(
                     "{name} exited during start-up ({status}); see {}",
-                    dir.join(format!("{name}.stderr")).display()
+                    ctx.dir.join(format!("{name}.stderr")).display()
                 );
             }
         }
         if Instant::now() > until {
             bail!(
-                "processes not ready within {} s: {:?} missing",
-                s.runtime.deadline_s,
+                "processes not ready within {deadline_s} s: {:?} missing",
                 children
                     .keys()
                     .filter(|k| !ready.contains(*k))
@@ -359,135 +407,173 @@ fn supervise_inner(
         }
         l.ep.wait(Duration::from_millis(100));
     }
-    let all = s.agent_ids();
-    l.broadcast(
-        0,
-        Control::Topology {
-            epoch: 0,
-            from_step: 0,
-            neighbours: s.topology(&l.alive),
-            cause: TopologyCause::Start,
-        },
-        &all,
-    )?;
-    let mut latest = 0u32;
-    let mut announced: BTreeSet<u32> = BTreeSet::new();
-    // Agents we removed, and the first step without them: until then they are still
-    // needed, and a crash of theirs is a failure like any other.
-    let mut removed_by_us: BTreeMap<AgentId, u32> = BTreeMap::new();
-    // Every agent's service is heard here: an agent silent for half the deadline (agents
-    // publish a keep-alive every eighth of it while idle) is hung, and killed, so that
-    // its neighbours, whose own waits end at the full deadline, re-solve without it.
-    let mut last_heard: BTreeMap<AgentId, Instant> =
-        all.iter().map(|&a| (a, Instant::now())).collect();
-    let mut hung: BTreeSet<AgentId> = BTreeSet::new();
-    let silence = Duration::from_secs_f64(s.runtime.deadline_s / 2.0);
-    let progress = crate::progress::Progress::new(steps, opts.progress);
-    let mut tail = Tail::new(dir.join("steps.jsonl"));
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            l.broadcast(latest, Control::Shutdown, &all)?;
-            bail!("interrupted by the user at step {latest}");
-        }
-        let mut finished = None;
-        let mut requests = Vec::new();
-        for (peer, _, m) in l.ep.drain() {
+    Ok(())
+}
+
+/// What one pass over the launcher's inbox brought.
+struct Inbox {
+    /// The plant finished (with an error if it ended early).
+    finished: Option<Option<String>>,
+    /// `launcher remove` requests.
+    requests: Vec<Vec<AgentId>>,
+}
+
+/// The launcher's state while a run goes.
+struct Supervisor<'a, 'c> {
+    ctx: Ctx<'c>,
+    l: Launch,
+    all: Vec<AgentId>,
+    summary: &'a mut Summary,
+    children: &'a mut BTreeMap<String, Child>,
+    /// The step under way (from the plant's measurements).
+    latest: u32,
+    /// Scripted events already announced, by step.
+    announced: BTreeSet<u32>,
+    /// Agents we removed, and the first step without them: until then they are still
+    /// needed, and a crash of theirs is a failure like any other.
+    removed_by_us: BTreeMap<AgentId, u32>,
+    /// Every agent's service is heard here: an agent silent for half the deadline (agents
+    /// publish a keep-alive every eighth of it while idle) is hung, and killed, so that
+    /// its neighbours, whose own waits end at the full deadline, re-solve without it.
+    last_heard: BTreeMap<AgentId, Instant>,
+    hung: BTreeSet<AgentId>,
+    silence: Duration,
+    progress: crate::progress::Progress,
+    tail: Tail,
+}
+
+impl Supervisor<'_, '_> {
+    fn drain(&mut self) -> Inbox {
+        let mut inbox = Inbox {
+            finished: None,
+            requests: Vec::new(),
+        };
+        for (peer, _, m) in self.l.ep.drain() {
             if let Some(id) = peer
                 .strip_prefix("agent-")
                 .and_then(|v| v.parse::<AgentId>().ok())
             {
-                last_heard.insert(id, Instant::now());
+                self.last_heard.insert(id, Instant::now());
             }
             let Ok(m) = m else { continue };
             match m.payload {
                 Payload::Measurement(_) if peer == "plant" => {
-                    if m.header.step > latest {
-                        let last = tail.latest();
-                        progress.step(
-                            m.header.step,
-                            last.as_ref().map_or(0.0, |r| r.wall_time_s),
-                            last.as_ref().map_or(f64::NAN, |r| r.cost.cooperation),
-                        );
+                    if m.header.step > self.latest {
+                        self.report_progress(m.header.step);
                     }
-                    latest = m.header.step;
+                    self.latest = m.header.step;
                 }
-                Payload::Finished { error } if peer == "plant" => finished = Some(error),
-                Payload::RemoveRequest { agents } if peer == REMOTE => requests.push(agents),
+                Payload::Finished { error } if peer == "plant" => inbox.finished = Some(error),
+                Payload::RemoveRequest { agents } if peer == REMOTE => inbox.requests.push(agents),
                 _ => {}
             }
         }
-        if let Some(error) = finished {
-            let last = tail.latest();
-            progress.step(
-                steps,
-                last.as_ref().map_or(0.0, |r| r.wall_time_s),
-                last.as_ref().map_or(f64::NAN, |r| r.cost.cooperation),
-            );
-            progress.finish();
-            l.broadcast(steps, Control::Shutdown, &all)?;
-            if let Some(e) = error {
-                bail!("plant: {e}");
-            }
-            return Ok(());
+        inbox
+    }
+
+    fn report_progress(&mut self, step: u32) {
+        let last = self.tail.latest();
+        self.progress.step(
+            step,
+            last.as_ref().map_or(0.0, |r| r.wall_time_s),
+            last.as_ref().map_or(f64::NAN, |r| r.cost.cooperation),
+        );
+    }
+
+    /// The plant is done: stop everyone.
+    fn finish(&mut self, error: Option<String>) -> anyhow::Result<()> {
+        self.report_progress(self.ctx.steps);
+        self.progress.finish();
+        self.l
+            .broadcast(self.ctx.steps, Control::Shutdown, &self.all)?;
+        if let Some(e) = error {
+            bail!("plant: {e}");
         }
-        // Scripted events: announced while the step before them runs; the plant holds the
-        // event's step until the announcement is in.
+        Ok(())
+    }
+
+    /// Scripted events: announced while the step before them runs; the plant holds the
+    /// event's step until the announcement is in.
+    fn announce_scripted_events(&mut self) -> anyhow::Result<()> {
+        let s = self.ctx.s;
         for ev in &s.events {
-            if ev.step <= latest + 1 && !announced.contains(&ev.step) && ev.step < steps {
-                announced.insert(ev.step);
-                let gone: Vec<AgentId> = ev
-                    .remove
-                    .iter()
-                    .copied()
-                    .filter(|a| l.alive.contains(a))
-                    .collect();
-                removed_by_us.extend(gone.iter().map(|&a| (a, ev.step)));
-                let epoch = l.announce(s, ev.step, &gone, TopologyCause::Scripted)?;
-                summary.events.push(EventRecord {
-                    step: ev.step,
-                    kind: "remove".into(),
-                    agents: gone,
-                    epoch,
-                });
+            let due = ev.step <= self.latest + 1 && ev.step < self.ctx.steps;
+            if !due || !self.announced.insert(ev.step) {
+                continue;
             }
+            let gone: Vec<AgentId> = ev
+                .remove
+                .iter()
+                .copied()
+                .filter(|a| self.l.alive.contains(a))
+                .collect();
+            self.removed_by_us
+                .extend(gone.iter().map(|&a| (a, ev.step)));
+            let epoch = self
+                .l
+                .announce(s, ev.step, &gone, TopologyCause::Scripted)?;
+            self.summary.events.push(EventRecord {
+                step: ev.step,
+                kind: "remove".into(),
+                agents: gone,
+                epoch,
+            });
         }
+        Ok(())
+    }
+
+    /// `launcher remove`: the agents leave at the next step.
+    fn handle_remove_requests(&mut self, requests: Vec<Vec<AgentId>>) -> anyhow::Result<()> {
         for agents in requests {
-            let gone: Vec<AgentId> = agents.into_iter().filter(|a| l.alive.contains(a)).collect();
-            if gone.is_empty() || gone.len() == l.alive.len() {
+            let gone: Vec<AgentId> = agents
+                .into_iter()
+                .filter(|a| self.l.alive.contains(a))
+                .collect();
+            if gone.is_empty() || gone.len() == self.l.alive.len() {
                 tracing::warn!(
                     ?gone,
                     "ignoring a removal request that names no live agent or all of them"
                 );
                 continue;
             }
-            removed_by_us.extend(gone.iter().map(|&a| (a, latest + 1)));
-            let epoch = l.announce(s, latest + 1, &gone, TopologyCause::Command)?;
-            summary.events.push(EventRecord {
-                step: latest + 1,
+            let from = self.latest + 1;
+            self.removed_by_us.extend(gone.iter().map(|&a| (a, from)));
+            let epoch = self
+                .l
+                .announce(self.ctx.s, from, &gone, TopologyCause::Command)?;
+            self.summary.events.push(EventRecord {
+                step: from,
                 kind: "remove (command)".into(),
                 agents: gone,
                 epoch,
             });
         }
-        for (&id, heard) in &last_heard {
-            let name = agent_name(id);
-            if hung.contains(&id) || heard.elapsed() < silence {
+        Ok(())
+    }
+
+    /// Kill agents silent for half the deadline; [`Self::reap`] then handles them.
+    fn kill_hung(&mut self) {
+        for (&id, heard) in &self.last_heard {
+            if self.hung.contains(&id) || heard.elapsed() < self.silence {
                 continue;
             }
-            if let Some(c) = children.get_mut(&name) {
+            if let Some(c) = self.children.get_mut(&agent_name(id)) {
                 tracing::warn!(
                     agent = id,
                     silent_s = heard.elapsed().as_secs_f64(),
-                    step = latest,
+                    step = self.latest,
                     "agent hung; killing it"
                 );
                 let _ = c.kill();
-                hung.insert(id);
+                self.hung.insert(id);
             }
         }
-        // Failures: a process that exits without being told to.
+    }
+
+    /// Failures: processes that exited without being told to.
+    fn reap(&mut self) -> anyhow::Result<()> {
         let mut dead = Vec::new();
-        for (name, c) in children.iter_mut() {
+        for (name, c) in self.children.iter_mut() {
             if let Ok(Some(status)) = c.try_wait() {
                 dead.push((name.clone(), status));
             }
@@ -499,79 +585,99 @@ fn supervise_inner(
             use std::os::unix::process::ExitStatusExt;
             st.signal() == Some(SIGINT)
         }) {
+            let stop = self.ctx.stop;
             let until = Instant::now() + Duration::from_millis(500);
             while !stop.load(Ordering::SeqCst) && Instant::now() < until {
                 std::thread::sleep(Duration::from_millis(10));
             }
             if stop.load(Ordering::SeqCst) {
-                continue;
+                return Ok(());
             }
         }
         for (name, status) in dead {
-            children.remove(&name);
+            self.children.remove(&name);
             if name == "plant" {
-                // A panic goes to stderr, not to the log: show its end here.
-                let stderr = dir.join("plant.stderr");
-                let text = std::fs::read_to_string(&stderr).unwrap_or_default();
-                let lines: Vec<&str> = text.lines().collect();
-                let tail = lines[lines.len().saturating_sub(5)..].join("\n");
-                bail!(
-                    "the plant exited ({status}) at step {latest}; see {} and {}{}",
-                    dir.join("plant.log").display(),
-                    stderr.display(),
-                    if tail.is_empty() {
-                        String::new()
-                    } else {
-                        format!(", which ends:\n{tail}")
-                    }
-                );
+                return Err(self.plant_exited(status));
             }
             let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);
-            // A removed agent exits cleanly once its removal is in effect. One that dies
-            // before (its removal pending, the step under way still waiting for it) is a
-            // failure: the step is solved again without it, and so without the others of
-            // its pending removal, which leave one step early.
-            let pending = match removed_by_us.get(&id) {
-                Some(&from) => !status.success() && latest < from,
-                None => false,
-            };
-            if !pending && (removed_by_us.contains_key(&id) || !l.alive.contains(&id)) {
-                continue;
+            self.agent_exited(id, &name, status)?;
+        }
+        Ok(())
+    }
+
+    fn plant_exited(&self, status: std::process::ExitStatus) -> anyhow::Error {
+        // A panic goes to stderr, not to the log: show its end here.
+        let dir = self.ctx.dir;
+        let stderr = dir.join("plant.stderr");
+        let text = std::fs::read_to_string(&stderr).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        let tail = lines[lines.len().saturating_sub(5)..].join("\n");
+        anyhow::anyhow!(
+            "the plant exited ({status}) at step {}; see {} and {}{}",
+            self.latest,
+            dir.join("plant.log").display(),
+            stderr.display(),
+            if tail.is_empty() {
+                String::new()
+            } else {
+                format!(", which ends:\n{tail}")
             }
-            if l.alive.iter().all(|&a| a == id) {
-                bail!("the last agent ({name}) failed ({status})");
-            }
-            tracing::warn!(agent = id, %status, step = latest, pending, "agent failed; re-forming the topology");
-            let epoch = l.announce(s, latest, &[id], TopologyCause::Failure)?;
-            if pending {
-                let early: Vec<AgentId> = removed_by_us
-                    .iter()
-                    .filter(|&(_, &from)| from > latest)
-                    .map(|(&a, _)| a)
-                    .collect();
-                for a in early {
-                    removed_by_us.insert(a, latest);
+        )
+    }
+
+    fn agent_exited(
+        &mut self,
+        id: AgentId,
+        name: &str,
+        status: std::process::ExitStatus,
+    ) -> anyhow::Result<()> {
+        let latest = self.latest;
+        // A removed agent exits cleanly once its removal is in effect. One that dies
+        // before (its removal pending, the step under way still waiting for it) is a
+        // failure: the step is solved again without it, and so without the others of
+        // its pending removal, which leave one step early.
+        let pending = match self.removed_by_us.get(&id) {
+            Some(&from) => !status.success() && latest < from,
+            None => false,
+        };
+        if !pending && (self.removed_by_us.contains_key(&id) || !self.l.alive.contains(&id)) {
+            return Ok(());
+        }
+        if self.l.alive.iter().all(|&a| a == id) {
+            bail!("the last agent ({name}) failed ({status})");
+        }
+        tracing::warn!(agent = id, %status, step = latest, pending, "agent failed; re-forming the topology");
+        let epoch = self
+            .l
+            .announce(self.ctx.s, latest, &[id], TopologyCause::Failure)?;
+        if pending {
+            for from in self.removed_by_us.values_mut() {
+                if *from > latest {
+                    *from = latest;
                 }
             }
-            let status = if hung.contains(&id) {
-                format!("no message within {} s (killed)", silence.as_secs_f64())
-            } else {
-                status.to_string()
-            };
-            summary.failures.push(FailureRecord {
-                agent: id,
-                step: latest,
-                status,
-                epoch,
-            });
-            summary.events.push(EventRecord {
-                step: latest,
-                kind: "failure".into(),
-                agents: vec![id],
-                epoch,
-            });
         }
-        l.ep.wait(Duration::from_millis(100));
+        let status = if self.hung.contains(&id) {
+            format!(
+                "no message within {} s (killed)",
+                self.silence.as_secs_f64()
+            )
+        } else {
+            status.to_string()
+        };
+        self.summary.failures.push(FailureRecord {
+            agent: id,
+            step: latest,
+            status,
+            epoch,
+        });
+        self.summary.events.push(EventRecord {
+            step: latest,
+            kind: "failure".into(),
+            agents: vec![id],
+            epoch,
+        });
+        Ok(())
     }
 }
 
