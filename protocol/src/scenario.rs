@@ -386,7 +386,21 @@ impl Scenario {
             field: field.to_string(),
             message,
         };
-        let (nx, nu) = (self.model.nx(), self.model.nu());
+        self.validate_basics(&bad)?;
+        self.validate_model(&bad)?;
+        self.validate_mpc_and_cost(&bad)?;
+        self.validate_constraints(&bad)?;
+        self.validate_task(&bad)?;
+        let ids = self.validate_agents(&bad)?;
+        self.validate_edges(&ids, &bad)?;
+        self.validate_events(&ids, &bad)?;
+        seconds(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
+        seconds(self.runtime.step_timeout_s, "runtime.step_timeout_s", &bad)?;
+        Ok(())
+    }
+
+    /// Name, steps, sampling time.
+    fn validate_basics<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
         // The name becomes a folder name under runs/: no separators, no hidden or
         // parent folders.
         if self.name.trim().is_empty()
@@ -403,6 +417,11 @@ impl Scenario {
         }
         count(self.steps.into(), MAX_STEPS, "steps", &bad)?;
         positive(self.sampling_time, "sampling_time", &bad)?;
+        Ok(())
+    }
+
+    /// The model, that it is the task's, and the plant.
+    fn validate_model<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
         match &self.model {
             ModelSpec::Satellite {
                 mu, mass, substeps, ..
@@ -432,6 +451,12 @@ impl Scenario {
             "plant.substeps",
             &bad,
         )?;
+        Ok(())
+    }
+
+    /// Horizon, period, iterations, penalty, weights.
+    fn validate_mpc_and_cost<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+        let (nx, nu) = (self.model.nx(), self.model.nu());
         let m = &self.mpc;
         count(m.horizon.into(), MAX_HORIZON, "mpc.horizon", &bad)?;
         count(m.period.into(), MAX_HORIZON, "mpc.period", &bad)?;
@@ -475,6 +500,12 @@ impl Scenario {
                 format!("must be finite and ≥ 0, got {}", self.cost.change_weight),
             ));
         }
+        Ok(())
+    }
+
+    /// State and input bounds.
+    fn validate_constraints<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+        let (nx, nu) = (self.model.nx(), self.model.nu());
         let c = &self.constraints;
         dim(&c.state_min, nx, "constraints.state_min", &bad)?;
         dim(&c.state_max, nx, "constraints.state_max", &bad)?;
@@ -493,6 +524,13 @@ impl Scenario {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The task's own fields.
+    fn validate_task<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+        let (nx, nu) = (self.model.nx(), self.model.nu());
+        let m = &self.mpc;
         match &self.task {
             TaskSpec::Constellation {
                 spacing_deg,
@@ -513,6 +551,13 @@ impl Scenario {
             }
             TaskSpec::NarrowPath(np) => np.validate(nx, nu, &bad)?,
         }
+        Ok(())
+    }
+
+    /// Ids, initial states inside the bounds, task parameters; returns the ids.
+    fn validate_agents<E>(&self, bad: &impl Fn(&str, String) -> E) -> Result<BTreeSet<AgentId>, E> {
+        let nx = self.model.nx();
+        let c = &self.constraints;
         if self.agents.is_empty() {
             return Err(bad("agents", "at least one agent is needed".into()));
         }
@@ -547,6 +592,15 @@ impl Scenario {
                 }
             }
         }
+        Ok(ids)
+    }
+
+    /// Edges between known agents, no self-loops or duplicates.
+    fn validate_edges<E>(
+        &self,
+        ids: &BTreeSet<AgentId>,
+        bad: &impl Fn(&str, String) -> E,
+    ) -> Result<(), E> {
         let mut seen = BTreeSet::new();
         for (k, e) in self.edges.iter().enumerate() {
             for end in e {
@@ -567,6 +621,15 @@ impl Scenario {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// Events inside the run, in order, removing known agents once, not all of them.
+    fn validate_events<E>(
+        &self,
+        ids: &BTreeSet<AgentId>,
+        bad: &impl Fn(&str, String) -> E,
+    ) -> Result<(), E> {
         let mut last = 0;
         let mut removed = BTreeSet::new();
         for (k, ev) in self.events.iter().enumerate() {
@@ -604,8 +667,6 @@ impl Scenario {
         if removed.len() == ids.len() {
             return Err(bad("events", "the events remove every agent".into()));
         }
-        seconds(self.runtime.deadline_s, "runtime.deadline_s", &bad)?;
-        seconds(self.runtime.step_timeout_s, "runtime.step_timeout_s", &bad)?;
         Ok(())
     }
 
