@@ -85,125 +85,205 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     for &a in &ids {
         ep.connect(&agent_name(a))?;
     }
-    let (mut plant, mut csv) = crate::plant_of(model, scenario, dir)?;
-    let mut jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
-    let msg =
-        |step: u32, epoch: u32, payload: Payload| Message::control(run, 0, epoch, step, payload);
-    let parent = dyncoop_protocol::ipc::ParentWatch::new();
-    ep.send(&msg(0, 0, Payload::Ready), &["launcher"])?;
-    let mut st = State {
-        epoch: 0,
-        live: ids.iter().copied().collect(),
-        pending: VecDeque::new(),
-        scripted_done: BTreeSet::new(),
+    let (plant, csv) = crate::plant_of(model, scenario, dir)?;
+    let jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
+    let mut p = PlantRun {
+        scenario,
+        run,
+        ep,
+        st: State {
+            epoch: 0,
+            live: ids.iter().copied().collect(),
+            pending: VecDeque::new(),
+            scripted_done: BTreeSet::new(),
+        },
+        plant,
+        csv,
+        jsonl,
+        parent: dyncoop_protocol::ipc::ParentWatch::new(),
+        step_timeout: Duration::from_secs_f64(scenario.runtime.step_timeout_s),
     };
-    // Wait for the start signal (epoch 0).
-    loop {
-        let mut go = false;
-        for (_, _, m) in ep.drain() {
-            if let Ok(Message {
-                payload: Payload::Control(Control::Topology { epoch: 0, .. }),
-                ..
-            }) = m
-            {
-                go = true;
-            }
-        }
-        if go {
-            break;
-        }
-        if parent.parent_gone() {
+    p.ep.send(&p.msg(0, Payload::Ready), &["launcher"])?;
+    p.await_start()?;
+    for t in 0..steps {
+        p.await_scripted_topology(t)?;
+        p.publish_measurement(t)?;
+        let started = Instant::now();
+        let got = p.collect_actuations(t)?;
+        p.record_and_integrate(t, started.elapsed().as_secs_f64(), &got)?;
+    }
+    p.ep.send(
+        &p.msg(steps, Payload::Finished { error: None }),
+        &["launcher"],
+    )?;
+    Ok(steps)
+}
+
+/// The plant process's state over a run.
+struct PlantRun<'a, M, const NX: usize, const NU: usize> {
+    scenario: &'a Scenario,
+    run: u64,
+    ep: Endpoint,
+    st: State,
+    plant: Plant<M, NX, NU>,
+    csv: crate::TrajectoryWriter,
+    jsonl: std::io::BufWriter<std::fs::File>,
+    parent: dyncoop_protocol::ipc::ParentWatch,
+    step_timeout: Duration,
+}
+
+impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> PlantRun<'_, M, NX, NU> {
+    fn msg(&self, step: u32, payload: Payload) -> Message {
+        Message::control(self.run, 0, self.st.epoch, step, payload)
+    }
+
+    fn check_parent(&self) -> Result<(), PlantProcessError> {
+        if self.parent.parent_gone() {
             return Err(PlantProcessError::LauncherGone);
         }
-        ep.wait(Duration::from_secs(1));
+        Ok(())
     }
-    let step_timeout = Duration::from_secs_f64(scenario.runtime.step_timeout_s);
-    let names = |live: &BTreeSet<AgentId>| -> Vec<String> {
-        live.iter()
-            .map(|&a| agent_name(a))
-            .chain(["launcher".to_string()])
-            .collect()
-    };
-    for t in 0..steps {
-        // A scripted event at t: its topology must be in force before the step starts.
-        let scripted = scenario.events.iter().any(|e| e.step == t);
-        let t_start = Instant::now();
+
+    /// Wait for the start signal (the topology of epoch 0).
+    fn await_start(&mut self) -> Result<(), PlantProcessError> {
         loop {
-            collect(&mut ep, &mut st, None, t, &mut BTreeMap::new(), &mut plant)?;
-            if !scripted || st.scripted_done.contains(&t) {
-                break;
+            let mut go = false;
+            for (_, _, m) in self.ep.drain() {
+                if let Ok(Message {
+                    payload: Payload::Control(Control::Topology { epoch: 0, .. }),
+                    ..
+                }) = m
+                {
+                    go = true;
+                }
             }
-            if t_start.elapsed() > step_timeout {
+            if go {
+                return Ok(());
+            }
+            self.check_parent()?;
+            self.ep.wait(Duration::from_secs(1));
+        }
+    }
+
+    /// A scripted event at `t`: its topology must be in force before the step starts.
+    fn await_scripted_topology(&mut self, t: u32) -> Result<(), PlantProcessError> {
+        let scripted = self.scenario.events.iter().any(|e| e.step == t);
+        let started = Instant::now();
+        loop {
+            collect(
+                &mut self.ep,
+                &mut self.st,
+                None,
+                t,
+                &mut BTreeMap::new(),
+                &mut self.plant,
+            )?;
+            if !scripted || self.st.scripted_done.contains(&t) {
+                return Ok(());
+            }
+            if started.elapsed() > self.step_timeout {
                 return Err(PlantProcessError::Stalled {
                     step: t,
                     agents: vec![],
-                    timeout: step_timeout,
+                    timeout: self.step_timeout,
                 });
             }
-            if parent.parent_gone() {
-                return Err(PlantProcessError::LauncherGone);
-            }
-            ep.wait(Duration::from_millis(200));
+            self.check_parent()?;
+            self.ep.wait(Duration::from_millis(200));
         }
-        let states = plant.states().clone();
+    }
+
+    /// The live vehicles' states to the agents (and the launcher, for progress).
+    fn publish_measurement(&mut self, t: u32) -> Result<(), PlantProcessError> {
         let m = Measurement {
-            states: states
+            states: self
+                .plant
+                .states()
                 .iter()
                 .map(|(a, x)| (*a, x.as_slice().to_vec()))
                 .collect(),
         };
-        let wake = names(&st.live);
+        let wake: Vec<String> = self
+            .st
+            .live
+            .iter()
+            .map(|&a| agent_name(a))
+            .chain(["launcher".to_string()])
+            .collect();
         let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
-        ep.send(&msg(t, st.epoch, Payload::Measurement(m)), &wake)?;
+        let msg = self.msg(t, Payload::Measurement(m));
+        self.ep.send(&msg, &wake)?;
+        Ok(())
+    }
+
+    /// Every live agent's actuation for step `t` in the current epoch.
+    fn collect_actuations(
+        &mut self,
+        t: u32,
+    ) -> Result<BTreeMap<AgentId, (u32, Actuation)>, PlantProcessError> {
         let started = Instant::now();
         let mut got: BTreeMap<AgentId, (u32, Actuation)> = BTreeMap::new();
         loop {
-            collect(&mut ep, &mut st, Some(t), t, &mut got, &mut plant)?;
-            if st
-                .live
-                .iter()
-                .all(|a| got.get(a).is_some_and(|(e, _)| *e == st.epoch))
-            {
-                break;
+            collect(
+                &mut self.ep,
+                &mut self.st,
+                Some(t),
+                t,
+                &mut got,
+                &mut self.plant,
+            )?;
+            let epoch = self.st.epoch;
+            let answered = |a: &AgentId| got.get(a).is_some_and(|(e, _)| *e == epoch);
+            if self.st.live.iter().all(answered) {
+                return Ok(got);
             }
-            if started.elapsed() > step_timeout {
+            if started.elapsed() > self.step_timeout {
                 // Missing: no answer in the current epoch (an answer for an older
                 // topology does not count, as in the loop's condition).
-                let missing = st
+                let missing = self
+                    .st
                     .live
                     .iter()
                     .copied()
-                    .filter(|a| got.get(a).is_none_or(|(e, _)| *e != st.epoch))
+                    .filter(|a| !answered(a))
                     .collect();
                 return Err(PlantProcessError::Stalled {
                     step: t,
                     agents: missing,
-                    timeout: step_timeout,
+                    timeout: self.step_timeout,
                 });
             }
-            if parent.parent_gone() {
-                return Err(PlantProcessError::LauncherGone);
-            }
-            ep.wait(Duration::from_millis(500));
+            self.check_parent()?;
+            self.ep.wait(Duration::from_millis(500));
         }
-        let wall = started.elapsed().as_secs_f64();
-        let states = plant.states().clone();
-        let contrib: BTreeMap<AgentId, AgentStep> = st
+    }
+
+    /// Record the step (trajectories, step record, both flushed) and integrate it.
+    fn record_and_integrate(
+        &mut self,
+        t: u32,
+        wall: f64,
+        got: &BTreeMap<AgentId, (u32, Actuation)>,
+    ) -> Result<(), PlantProcessError> {
+        let states = self.plant.states().clone();
+        let contrib: BTreeMap<AgentId, AgentStep> = self
+            .st
             .live
             .iter()
             .map(|a| {
                 let act = &got[a].1;
+                let x = states[a].as_slice().to_vec();
                 (
                     *a,
                     AgentStep {
-                        x: states[a].as_slice().to_vec(),
+                        x,
                         u: act.input.clone(),
                         stats: act.stats,
                     },
                 )
             })
             .collect();
-        let rec = record_step(t, wall, &contrib, &scenario.constraints);
+        let rec = record_step(t, wall, &contrib, &self.scenario.constraints);
         let inputs: BTreeMap<AgentId, SVector<f64, NU>> = contrib
             .iter()
             .map(|(id, a)| (*id, SVector::from_column_slice(&a.u)))
@@ -212,20 +292,16 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             .iter()
             .map(|(id, u)| (*id, (states[id], *u)))
             .collect();
-        csv.write_step(t, &rows)?;
+        self.csv.write_step(t, &rows)?;
         writeln!(
-            jsonl,
+            self.jsonl,
             "{}",
             serde_json::to_string(&rec).expect("record serializes")
         )?;
-        jsonl.flush()?;
-        plant.step(t, &inputs)?;
+        self.jsonl.flush()?;
+        self.plant.step(t, &inputs)?;
+        Ok(())
     }
-    ep.send(
-        &msg(steps, st.epoch, Payload::Finished { error: None }),
-        &["launcher"],
-    )?;
-    Ok(steps)
 }
 
 /// Drain messages: actuations for `step` into `got`, topology changes applied when due.
