@@ -279,7 +279,7 @@ impl Endpoint {
         match self.listener.timed_wait(|_| woken = true, timeout) {
             Ok(_) => {}
             // A signal (Ctrl-C) interrupts the wait; the caller's loop handles it.
-            Err(e) if format!("{e:?}").contains("Interrupt") => woken = true,
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => woken = true,
             Err(e) => tracing::warn!(error = ?e, "event wait failed"),
         }
         // Consume everything pending so the next wait blocks again.
