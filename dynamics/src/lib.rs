@@ -7,11 +7,13 @@
 
 pub mod discretize;
 pub mod double_integrator;
+pub mod quadrotor;
 pub mod satellite;
 pub mod scaling;
 
 pub use discretize::{euler_step, rk4_step, Integrator};
 pub use double_integrator::DoubleIntegrator;
+pub use quadrotor::Quadrotor;
 pub use satellite::Satellite;
 pub use scaling::{Sampled, Scaling};
 
