@@ -23,4 +23,5 @@ pub mod qp;
 pub mod solver;
 pub mod sparse;
 pub mod team;
+pub mod terminal;
 pub mod transport;

@@ -47,7 +47,16 @@ impl Quadrotor {
 
 impl Dynamics<10, 3> for Quadrotor {
     const STATE_NAMES: [&'static str; 10] = [
-        "z_1", "z_2", "z_3", "theta", "phi", "v_1", "v_2", "v_3", "omega_theta", "omega_phi",
+        "z_1",
+        "z_2",
+        "z_3",
+        "theta",
+        "phi",
+        "v_1",
+        "v_2",
+        "v_3",
+        "omega_theta",
+        "omega_phi",
     ];
     const INPUT_NAMES: [&'static str; 3] = ["u_theta", "u_phi", "u_thrust"];
 

@@ -81,6 +81,13 @@ enum Command {
         /// Scenario file (TOML).
         scenario: PathBuf,
     },
+    /// Design the quadrotors' reference-generic terminal ingredients (LMIs, offline) and
+    /// write them with their inputs (needs the `terminal-design` feature: BLAS/LAPACK).
+    TerminalDesign {
+        /// Output file.
+        #[arg(default_value = "scenarios/quadrotors.terminal.json")]
+        out: PathBuf,
+    },
 }
 
 fn main() {
@@ -162,8 +169,34 @@ fn run() -> anyhow::Result<()> {
             let s = Scenario::load(&scenario)?;
             print!("{}", s.to_toml());
         }
+        Command::TerminalDesign { out } => terminal_design(&out)?,
     }
     Ok(())
+}
+
+#[cfg(feature = "terminal-design")]
+fn terminal_design(out: &std::path::Path) -> anyhow::Result<()> {
+    use dyncoop_agent::kinds::quadrotors::{design_terminal, TerminalInputs};
+    let started = std::time::Instant::now();
+    let cached = design_terminal(&TerminalInputs::paper()).map_err(|e| anyhow::anyhow!(e))?;
+    std::fs::write(out, serde_json::to_string_pretty(&cached)? + "\n")
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", out.display()))?;
+    println!(
+        "terminal design written to {} in {:.1} s: alpha = {:e}",
+        out.display(),
+        started.elapsed().as_secs_f64(),
+        cached.terminal.alpha
+    );
+    Ok(())
+}
+
+#[cfg(not(feature = "terminal-design"))]
+fn terminal_design(_out: &std::path::Path) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this launcher was built without the terminal design; it needs BLAS and LAPACK \
+         (Debian: apt-get install libopenblas-dev libgfortran-12-dev), then \
+         cargo run --release -p dyncoop-launcher --features terminal-design -- terminal-design"
+    )
 }
 
 /// Load a scenario and apply `--qp-backend` (clap has already restricted it to the known

@@ -4,6 +4,7 @@
 //! of a scenario, and every binary calls it once.
 
 pub mod narrow_path;
+pub mod quadrotors;
 pub mod satellites;
 
 use crate::problem::{CooperationObjective, MpcSpec};
