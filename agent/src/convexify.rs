@@ -119,20 +119,59 @@ fn fingerprint(t: &Triplets) -> u64 {
 
 /// Whether `H + σI` (H given by its upper triangle) is positive definite.
 pub fn is_pd_shifted(h_upper: &Triplets, sigma: f64) -> bool {
-    let n = h_upper.rows;
-    let mut t = Triplets::new(n, n);
-    t.extend_shifted(h_upper, 0, 0);
-    for k in 0..n {
-        t.push(k, k, sigma);
+    ShiftedInertia::new(h_upper).is_pd(sigma)
+}
+
+/// Inertia tests of `H + σI` for many `σ`: the ordering and symbolic factorization of the
+/// pattern are made once, and each `σ` only refactors (a bisection needs ~40 of them).
+struct ShiftedInertia {
+    f: Option<QDLDLFactorisation<f64>>,
+    /// Position of each diagonal entry in the input matrix's values.
+    diag: Vec<usize>,
+    /// `H`'s diagonal as stored (duplicates summed).
+    base: Vec<f64>,
+    values: Vec<f64>,
+}
+
+impl ShiftedInertia {
+    fn new(h_upper: &Triplets) -> Self {
+        let n = h_upper.rows;
+        let mut t = Triplets::new(n, n);
+        t.extend_shifted(h_upper, 0, 0);
+        for k in 0..n {
+            // Added last, like the shift it stands for, so sums round the same way.
+            t.push(k, k, 0.0);
+        }
+        let m: CscMatrix<f64> = t.to_csc();
+        // Upper triangle with sorted rows: a column's diagonal entry is its last.
+        let diag: Vec<usize> = (0..n).map(|k| m.colptr[k + 1] - 1).collect();
+        let base = diag.iter().map(|&p| m.nzval[p]).collect();
+        let settings = QDLDLSettingsBuilder::default()
+            .regularize_enable(false)
+            .logical(true)
+            .build()
+            .expect("static QDLDL settings are valid");
+        Self {
+            f: QDLDLFactorisation::new(&m, Some(settings)).ok(),
+            diag,
+            base,
+            values: vec![0.0; n],
+        }
     }
-    let m: CscMatrix<f64> = t.to_csc();
-    let settings = QDLDLSettingsBuilder::default()
-        .regularize_enable(false)
-        .build()
-        .expect("static QDLDL settings are valid");
-    match QDLDLFactorisation::new(&m, Some(settings)) {
-        Ok(f) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
-        Err(_) => false,
+
+    fn is_pd(&mut self, sigma: f64) -> bool {
+        let Some(f) = self.f.as_mut() else {
+            return false;
+        };
+        for (v, b) in self.values.iter_mut().zip(&self.base) {
+            *v = b + sigma;
+        }
+        f.update_values(&self.diag, &self.values);
+        let n = self.diag.len();
+        match f.refactor() {
+            Ok(()) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
+            Err(_) => false,
+        }
     }
 }
 
@@ -149,13 +188,17 @@ fn inf_norm(h_upper: &Triplets, n: usize) -> f64 {
 
 /// Smallest eigenvalue by inertia bisection on the Gershgorin interval.
 pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
+    lambda_min_with(&mut ShiftedInertia::new(h_upper), h_upper, n)
+}
+
+fn lambda_min_with(inertia: &mut ShiftedInertia, h_upper: &Triplets, n: usize) -> f64 {
     let r = inf_norm(h_upper, n);
     let tol = LAMBDA_TOL * r.max(1.0);
     // λ_min ∈ [−r, r]; invariant: λ_min ≥ lo, λ_min < hi.
     let (mut lo, mut hi) = (-r - tol, r + tol);
     while hi - lo > tol {
         let mid = 0.5 * (lo + hi);
-        if is_pd_shifted(h_upper, -mid) {
+        if inertia.is_pd(-mid) {
             lo = mid;
         } else {
             hi = mid;
@@ -166,10 +209,11 @@ pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
 
 /// `λ_min` if it is below `threshold`, else `threshold` (one factorization when it is not).
 fn lambda_min_if_below(h_upper: &Triplets, n: usize, threshold: f64) -> f64 {
-    if is_pd_shifted(h_upper, -threshold) {
+    let mut inertia = ShiftedInertia::new(h_upper);
+    if inertia.is_pd(-threshold) {
         threshold
     } else {
-        lambda_min(h_upper, n)
+        lambda_min_with(&mut inertia, h_upper, n)
     }
 }
 
