@@ -167,3 +167,36 @@ fn narrow_path_short_in_process_works() {
         assert!(paths.contains(label), "paths.svg has no {label}");
     }
 }
+
+/// Restructuring must not change a number: the first five in-process steps of both short
+/// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
+/// (made with this code; the satellites' also equal the code before the scenario-kind
+/// restructure). A change meant to alter the numbers regenerates them with
+/// `launcher run scenarios/<name>.toml --in-process --steps 5` and says why.
+#[test]
+fn short_scenarios_match_their_golden_trajectories_works() {
+    for name in ["satellites_short", "narrow_path_short"] {
+        let s = scenario(&format!("{name}.toml"));
+        let dir = tempdir(&format!("golden-{name}"));
+        run_in_process(
+            &s,
+            &RunOptions {
+                steps: Some(5),
+                out: Some(dir.clone()),
+                progress: false,
+            },
+        )
+        .unwrap();
+        let got = std::fs::read(dir.join("trajectories.csv")).unwrap();
+        let want = std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/golden")
+                .join(format!("{name}_5_steps.csv")),
+        )
+        .unwrap();
+        assert!(
+            got == want,
+            "{name}: trajectories differ from the golden file"
+        );
+    }
+}
