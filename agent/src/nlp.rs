@@ -157,12 +157,7 @@ impl std::fmt::Debug for IneqRow {
 impl IneqRow {
     /// `f` at `z`.
     pub fn value(&self, z: &[f64]) -> f64 {
-        let args: Vec<HyperDual64> = self
-            .vars
-            .iter()
-            .map(|&i| HyperDual64::from_re(z[i]))
-            .collect();
-        (self.f)(&args).re
+        value(&self.vars, &self.f, z)
     }
 
     /// Value, gradient (per argument) and, if wanted, the upper triangle of the Hessian
@@ -188,12 +183,7 @@ impl ObjectiveTerm for SmoothTerm {
         self.part
     }
     fn value(&self, z: &[f64]) -> f64 {
-        let args: Vec<HyperDual64> = self
-            .vars
-            .iter()
-            .map(|&i| HyperDual64::from_re(z[i]))
-            .collect();
-        (self.f)(&args).re
+        value(&self.vars, &self.f, z)
     }
     fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
         let (_, grad, _) = derivatives(&self.vars, &self.f, z, false);
@@ -210,6 +200,12 @@ impl ObjectiveTerm for SmoothTerm {
             }
         }
     }
+}
+
+/// `f(z[vars])`.
+fn value(vars: &[usize], f: &RowFn, z: &[f64]) -> f64 {
+    let args: Vec<HyperDual64> = vars.iter().map(|&i| HyperDual64::from_re(z[i])).collect();
+    f(&args).re
 }
 
 /// Value, gradient (per argument) and the upper triangle of the Hessian (pairs `a ≤ b` in
