@@ -2,7 +2,9 @@
 //! the equality rows, over a sparse KKT system whose pattern never changes.
 //!
 //! The problem is [`QpData`]'s `min ½xᵀPx + qᵀx, A x = b, lb ≤ x ≤ ub` with `P ≻ 0` (the
-//! ADMM proximal term makes every local QP strongly convex). It is first reduced by the same
+//! ADMM proximal term makes every local QP strongly convex), except on the slack variables
+//! of inequality rows ([`crate::qp::InequalityRows`]), which have no cost and appear in
+//! one row each; the KKT ordering puts each right after its row (`Core::ordering`). It is first reduced by the same
 //! presolve as the Clarabel backend (fixed variables and singleton rows).
 //!
 //! **Why multipliers for the equalities.** The end satellites' optima are degenerate
@@ -36,8 +38,9 @@
 //! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −μI]` is the equilibrated, regularized KKT matrix
 //! with the working set `W₀` of the last factorization eliminated (rows and columns of
 //! fixed variables replaced by identity rows), factored by QDLDL. `μ` is the penalty `M` in
-//! equilibrated units; it also makes `K₀` quasi-definite, so any symmetric ordering
-//! factors. Its pattern is the same for every working set, so the ordering and symbolic
+//! equilibrated units; it also makes `K₀` quasi-definite (so any symmetric ordering
+//! factors) as long as every free variable has curvature; a free slack has none, and its
+//! zero diagonal is safe only after its row, which the ordering ensures. Its pattern is the same for every working set, so the ordering and symbolic
 //! analysis are reused and only the numbers are refactored. Changes of the working set
 //! since `W₀` are a border `[K₀ V; Vᵀ D]` solved through a small dense Schur complement;
 //! when the border grows past [`MAX_BORDER`] the matrix is refactored.
@@ -479,9 +482,13 @@ impl Core {
                 }
                 colptr.push(rowval.len());
             }
-            let order = amd::order(kept.len(), &colptr, &rowval, &amd::Control::default())
-                .map(|(p, _, _)| p)
-                .unwrap_or_else(|_| (0..kept.len()).collect());
+            let order = match amd::order(kept.len(), &colptr, &rowval, &amd::Control::default()) {
+                Ok((p, _, _)) => p,
+                Err(e) => {
+                    tracing::warn!(status = ?e, "AMD failed on the KKT pattern; natural order");
+                    (0..kept.len()).collect()
+                }
+            };
             let mut perm = Vec::with_capacity(nk);
             for p in order {
                 let k = kept[p];

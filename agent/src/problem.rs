@@ -1,4 +1,4 @@
-//! Assembly of agent i's local problem at time t (DESIGN.md, "The local problem").
+//! Assembly of agent i's local problem at time t (docs/architecture.md).
 //!
 //! Variable layout (the authors' order): `u(0..N−1) | x(1..N) | u_T(0..T−1) | x_T(0..T−1) |
 //! y_T(0..T−1) | copies`, with one copy block per neighbour j in ascending id: `ŷ_j(0..T−1)`,

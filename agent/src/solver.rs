@@ -1,9 +1,10 @@
 //! One agent's decentralized SQP with inner ADMM (Stomberg et al., as in the authors' code).
 //!
 //! Per step: warm start, exchange plans (neighbours' copies start at the owners' candidate
-//! outputs), then `L` outer iterations, each linearizing at `w^l`, convexifying the
+//! blocks), then `L` outer iterations, each linearizing at `w^l`, convexifying the
 //! Hessian and running `K` ADMM iterations of
-//! `min ½dᵀ(H+ρI)d + (∇f + γ + ρ(w^l − z̄))ᵀd  s.t.  J d = −c,  lb ≤ w^l + d ≤ ub`
+//! `min ½dᵀ(H+ρI)d + (∇f + γ + ρ(w^l − z̄))ᵀd  s.t.  J d = −c,  lo − g ≤ ∇g d ≤ hi − g,
+//! lb ≤ w^l + d ≤ ub` (`g` the inequality rows at `w^l`)
 //! followed by owner-based averaging of shared variables and `γ += ρ(w − z̄)`.
 //! Every variable takes part in the consensus (unshared ones have `z̄ = w`), so the ρ-term
 //! is a proximal term on them, as in the authors' scheme.
@@ -114,8 +115,9 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     /// Holder sets of every owner's outputs in the current topology (owner included).
     holders: BTreeMap<AgentId, BTreeSet<AgentId>>,
     prev: Option<Vec<f64>>,
-    /// Multipliers of the equality rows and of the inequality rows (the local QP's last).
+    /// Multipliers of the equality rows (the local QP's last).
     lambda: Vec<f64>,
+    /// Multipliers of the inequality rows (the local QP's last).
     nu: Vec<f64>,
     gamma: Vec<f64>,
     y_pr: Option<Vec<f64>>,
@@ -261,14 +263,16 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 }
             }
         }
-        // The working set follows the same re-layout; copies start free.
-        if let Some(old) = self.qp.active_set().filter(|a| a.len() == self.layout.n) {
-            let mut st = vec![0; layout.n];
+        // Coupling rows come and go with the neighbours: their multipliers start again.
+        let old_len = self.layout.n + self.nu.len();
+        self.nu = vec![0.0; self.coop.constraints(self.id, &layout).len()];
+        // The working set follows the same re-layout: the own variables keep their
+        // statuses, copies and inequality rows (whose set changed) start free.
+        if let Some(old) = self.qp.active_set().filter(|a| a.len() == old_len) {
+            let mut st = vec![0; layout.n + self.nu.len()];
             st[..own_end].copy_from_slice(&old[..own_end]);
             self.qp.set_active_set(st);
         }
-        // Coupling rows come and go with the neighbours: their multipliers start again.
-        self.nu = vec![0.0; self.coop.constraints(self.id, &layout).len()];
         self.layout = layout;
         self.gamma = gamma;
         self.prev = prev;
@@ -493,10 +497,13 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             return;
         }
         let n = lay.n;
+        // Variables, then one status per inequality row (its slack). The rows' statuses
+        // are kept as they are rather than shifted by a stage: the kind does not say which
+        // stage a row belongs to, and a stale status only costs working-set changes.
         let st = self
             .qp
             .active_set()
-            .filter(|a| a.len() >= n)
+            .filter(|a| a.len() == n + self.nu.len())
             .map(|st| {
                 let mut s = shift_status(&self.spec, lay, &st[..n]);
                 s.extend_from_slice(&st[n..]);
@@ -603,8 +610,9 @@ fn copy_ranges(lay: &Layout) -> impl Iterator<Item = std::ops::Range<usize>> + '
     lay.copies.iter().map(move |&(_, s)| s..s + clen)
 }
 
-/// The QP of one outer iteration at `w` with multipliers `lambda`, in the step `d = z − w`:
-/// `min ½dᵀ(H+ρI)d + ∇fᵀd  s.t.  J d = −c,  lb − w ≤ d ≤ ub − w`, with `H` convexified.
+/// The QP of one outer iteration at `w` with multipliers `lambda` (equalities) and `nu`
+/// (inequality rows), in the step `d = z − w`: `min ½dᵀ(H+ρI)d + ∇fᵀd  s.t.  J d = −c,
+/// lo − g ≤ ∇g d ≤ hi − g,  lb − w ≤ d ≤ ub − w`, with `H` convexified.
 /// The ADMM terms enter through the linear term only, so this is set up once per outer
 /// iteration. Returns the data (its `q` is the bare gradient) and what convexification did.
 pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(

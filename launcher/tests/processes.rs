@@ -345,11 +345,21 @@ fn narrow_path_processes_match_in_process_and_survive_a_kill_works() {
     );
     let out = dir.join("kill");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 2 * 4, &mut child);
+    wait_for_steps(&out, 4, &mut child);
     signal(&out, "agent-2", "-9");
     let status = wait(child, "narrow path with a killed agent");
     assert!(status.success(), "{}", summary(&out));
+    let s = summary(&out);
+    assert_eq!(s["failures"][0]["agent"], 2, "the kill is recorded: {s}");
+    let failed_at = s["failures"][0]["step"].as_u64().unwrap() as u32;
     assert_survivors(&out, &[1], 15);
+    assert!(
+        rows(&out)
+            .iter()
+            .filter(|(_, a)| *a == 2)
+            .all(|(st, _)| *st < failed_at),
+        "agent 2 has rows after its failure at step {failed_at}"
+    );
 }
 
 /// A local process that finds the run's services and speaks on them in others' names:
