@@ -54,16 +54,14 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         .map(|a| {
             let own = a.layout.yt() + a.layout.y_len();
             let mut m: Vec<usize> = (0..own).map(|i| offset[&a.id] + i).collect();
-            for &(j, _) in &a.layout.copies {
+            for c in &a.layout.copies {
                 let owner = agents
                     .iter()
-                    .find(|b| b.id == j)
+                    .find(|b| b.id == c.owner)
                     .expect("copy of an agent in the stack");
-                let start = offset[&j] + owner.layout.yt();
-                m.extend((0..a.layout.y_len()).map(|k| start + k));
-                if a.layout.share_states {
-                    let start = offset[&j] + owner.layout.x(1);
-                    m.extend((0..a.layout.horizon * a.layout.nx).map(|k| start + k));
+                for &k in &c.kinds {
+                    let start = offset[&c.owner] + owner.layout.own_range(k).start;
+                    m.extend((0..a.layout.block_len(k)).map(|i| start + i));
                 }
             }
             m

@@ -7,8 +7,10 @@
 //! `y_T(τ) = x_T(τ)[outputs]` is a linear equality.
 //!
 //! The shared variables are blocks (owner, kind, range): an agent's own `y_T` (and `x(1..N)`
-//! where shared) and its copies of its neighbours' ones. Messages carry an owner's blocks
-//! concatenated in [`Layout::shared_kinds`] order.
+//! where its task has neighbours copy them) and its copies of its neighbours' ones; which
+//! kinds an agent copies of which neighbour is the task's choice
+//! ([`CooperationObjective::copied_blocks`]). Messages carry blocks concatenated in
+//! [`BlockKind`] order.
 //!
 //! Quantities that grow by a fixed amount per period (the satellites' angle θ, by 2π) carry
 //! that amount, `period_offset`, in periodicity, terminal equality, stage cost and shifts.
@@ -55,9 +57,6 @@ pub struct MpcSpec<const NX: usize, const NU: usize> {
     pub period_offset: [f64; NX],
     /// State components that form the cooperation output.
     pub outputs: Vec<usize>,
-    /// Whether neighbours copy the predicted states `x(1..N)` (coupling constraints on
-    /// them), besides the cooperation output.
-    pub share_states: bool,
     /// Whether the authors' Hessian rule applies: drop the constraint curvature when
     /// `λ_min(∇²L) < −1` (satellites, quadrotors; not the double integrator).
     pub drop_curvature: bool,
@@ -89,16 +88,14 @@ pub struct Layout {
     pub nu: usize,
     /// Outputs per step.
     pub p: usize,
-    /// Neighbours whose blocks are copied, ascending, with the first index of the copy.
-    pub copies: Vec<(AgentId, usize)>,
-    /// Whether the predicted states are shared (after the output in each copy).
-    pub share_states: bool,
+    /// The neighbours' copied blocks, ascending by neighbour.
+    pub copies: Vec<CopyBlock>,
     /// Total number of variables.
     pub n: usize,
 }
 
 /// What a shared block holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum BlockKind {
     /// The cooperation output `y_T(0..T−1)`.
     Output,
@@ -106,26 +103,51 @@ pub enum BlockKind {
     States,
 }
 
+/// One neighbour's blocks as this agent holds them: `kinds` (in [`BlockKind`] order) one
+/// after the other from `start`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CopyBlock {
+    /// The neighbour that owns the blocks.
+    pub owner: AgentId,
+    /// First index of the copy.
+    pub start: usize,
+    /// The kinds copied, in order.
+    pub kinds: Vec<BlockKind>,
+}
+
 impl Layout {
-    /// The layout for the given sizes and neighbour set.
+    /// The layout for the given sizes and neighbours, each with the kinds of its blocks
+    /// this agent copies.
     pub fn new(
         horizon: usize,
         period: usize,
         nx: usize,
         nu: usize,
         p: usize,
-        neighbours: &[AgentId],
-        share_states: bool,
+        neighbours: &[(AgentId, Vec<BlockKind>)],
     ) -> Self {
         let mut nb = neighbours.to_vec();
-        nb.sort_unstable();
-        nb.dedup();
+        nb.sort_by_key(|(j, _)| *j);
+        nb.dedup_by_key(|(j, _)| *j);
         let own_end = horizon * (nu + nx) + period * (nu + nx + p);
-        let copy_len = period * p + if share_states { horizon * nx } else { 0 };
+        let len = |k: &BlockKind| match k {
+            BlockKind::Output => period * p,
+            BlockKind::States => horizon * nx,
+        };
+        let mut at = own_end;
         let copies = nb
-            .iter()
-            .enumerate()
-            .map(|(k, &j)| (j, own_end + k * copy_len))
+            .into_iter()
+            .map(|(owner, mut kinds)| {
+                kinds.sort_unstable();
+                kinds.dedup();
+                let start = at;
+                at += kinds.iter().map(len).sum::<usize>();
+                CopyBlock {
+                    owner,
+                    start,
+                    kinds,
+                }
+            })
             .collect();
         Self {
             horizon,
@@ -133,49 +155,75 @@ impl Layout {
             nx,
             nu,
             p,
-            n: own_end + nb.len() * copy_len,
+            n: at,
             copies,
-            share_states,
         }
     }
 
-    /// The shared block kinds, in message order.
-    pub fn shared_kinds(&self) -> &'static [BlockKind] {
-        if self.share_states {
-            &[BlockKind::Output, BlockKind::States]
-        } else {
-            &[BlockKind::Output]
+    /// Length of a block of `kind`.
+    pub fn block_len(&self, kind: BlockKind) -> usize {
+        match kind {
+            BlockKind::Output => self.y_len(),
+            BlockKind::States => self.horizon * self.nx,
         }
     }
 
-    /// The agent's own shared blocks, in message order.
+    /// The agent's own block of `kind`.
+    pub fn own_range(&self, kind: BlockKind) -> std::ops::Range<usize> {
+        match kind {
+            BlockKind::Output => self.yt()..self.yt() + self.y_len(),
+            BlockKind::States => self.x(1)..self.x(1) + self.horizon * self.nx,
+        }
+    }
+
+    /// The own shared block kinds, in order: the output always (consensus with itself
+    /// when nobody copies it), and whatever a neighbour copies (copying is symmetric).
+    pub fn own_kinds(&self) -> Vec<BlockKind> {
+        let mut kinds = vec![BlockKind::Output];
+        for c in &self.copies {
+            kinds.extend(c.kinds.iter().copied());
+        }
+        kinds.sort_unstable();
+        kinds.dedup();
+        kinds
+    }
+
+    /// The agent's own shared blocks, in [`own_kinds`](Self::own_kinds) order.
     pub fn own_shared(&self) -> Vec<std::ops::Range<usize>> {
-        self.shared_kinds()
-            .iter()
-            .map(|k| match k {
-                BlockKind::Output => self.yt()..self.yt() + self.y_len(),
-                BlockKind::States => self.x(1)..self.x(1) + self.horizon * self.nx,
-            })
+        self.own_kinds()
+            .into_iter()
+            .map(|k| self.own_range(k))
             .collect()
     }
 
-    /// Length of one neighbour's copy (all its shared blocks).
-    pub fn copy_len(&self) -> usize {
-        self.y_len()
-            + if self.share_states {
-                self.horizon * self.nx
-            } else {
-                0
+    /// The copy of neighbour `j`'s blocks.
+    pub fn copy_of(&self, j: AgentId) -> Option<&CopyBlock> {
+        self.copies.iter().find(|c| c.owner == j)
+    }
+
+    /// Length of a copy (all its blocks).
+    pub fn copy_len(&self, c: &CopyBlock) -> usize {
+        c.kinds.iter().map(|&k| self.block_len(k)).sum()
+    }
+
+    /// The range of the copy of neighbour `j`'s block of `kind`, if this agent holds one.
+    pub fn copy_range(&self, j: AgentId, kind: BlockKind) -> Option<std::ops::Range<usize>> {
+        let c = self.copy_of(j)?;
+        let mut at = c.start;
+        for &k in &c.kinds {
+            if k == kind {
+                return Some(at..at + self.block_len(k));
             }
+            at += self.block_len(k);
+        }
+        None
     }
 
     /// First index of the copy of neighbour `j`'s predicted state `x̂_j(k)`, `k ∈ 1..=N`.
     pub fn copy_state(&self, j: AgentId, k: usize) -> Option<usize> {
         debug_assert!(k >= 1 && k <= self.horizon);
-        self.share_states
-            .then(|| self.copy(j))
-            .flatten()
-            .map(|s| s + self.y_len() + (k - 1) * self.nx)
+        self.copy_range(j, BlockKind::States)
+            .map(|r| r.start + (k - 1) * self.nx)
     }
     /// First index of `u(k)`, `k ∈ 0..N`.
     pub fn u(&self, k: usize) -> usize {
@@ -200,7 +248,7 @@ impl Layout {
     }
     /// First index of the copy of neighbour `j`'s outputs.
     pub fn copy(&self, j: AgentId) -> Option<usize> {
-        self.copies.iter().find(|(a, _)| *a == j).map(|(_, s)| *s)
+        self.copy_range(j, BlockKind::Output).map(|r| r.start)
     }
     /// Length of one output trajectory, `T·p`.
     pub fn y_len(&self) -> usize {
@@ -208,7 +256,7 @@ impl Layout {
     }
     /// Neighbour ids (ascending).
     pub fn neighbours(&self) -> Vec<AgentId> {
-        self.copies.iter().map(|(a, _)| *a).collect()
+        self.copies.iter().map(|c| c.owner).collect()
     }
 }
 
@@ -221,6 +269,11 @@ pub trait CooperationObjective: Send + Sync {
     /// Smooth inequality rows of agent `me`'s problem.
     fn constraints(&self, _me: AgentId, _layout: &Layout) -> Vec<IneqRow> {
         Vec::new()
+    }
+    /// The blocks of neighbour `of` that agent `me` copies (the output by default). Must
+    /// be symmetric: `me` copies of `of` what `of` copies of `me`.
+    fn copied_blocks(&self, _me: AgentId, _of: AgentId) -> Vec<BlockKind> {
+        vec![BlockKind::Output]
     }
 }
 
@@ -480,8 +533,10 @@ pub fn shift_status<const NX: usize, const NU: usize>(
         copy(layout.xt(tau), layout.xt(src), NX);
         let p = layout.p;
         copy(layout.yt() + tau * p, layout.yt() + src * p, p);
-        for &(_, start) in &layout.copies {
-            copy(start + tau * p, start + src * p, p);
+        for c in &layout.copies {
+            if let Some(r) = layout.copy_range(c.owner, BlockKind::Output) {
+                copy(r.start + tau * p, r.start + src * p, p);
+            }
         }
     }
     st

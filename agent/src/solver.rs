@@ -13,7 +13,7 @@ use crate::active_set::ActiveSetWithFallback;
 use crate::convexify::{Convexifier, ConvexifyInfo};
 use crate::nlp::Nlp;
 use crate::problem::{
-    build_nlp, shift_output, shift_status, warm_start_initial, warm_start_shifted,
+    build_nlp, shift_output, shift_status, warm_start_initial, warm_start_shifted, BlockKind,
     CooperationObjective, Layout, MpcSpec,
 };
 use crate::qp::{ClarabelQp, InequalityRows, QpBackend, QpData};
@@ -112,8 +112,9 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     settings: SolverSettings,
     layout: Layout,
     epoch: u32,
-    /// Holder sets of every owner's outputs in the current topology (owner included).
-    holders: BTreeMap<AgentId, BTreeSet<AgentId>>,
+    /// Holder sets of every owner's blocks, per kind, in the current topology (owner
+    /// included).
+    holders: Holders,
     prev: Option<Vec<f64>>,
     /// Multipliers of the equality rows (the local QP's last).
     lambda: Vec<f64>,
@@ -140,8 +141,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         settings: SolverSettings,
         topology: &[(AgentId, Vec<AgentId>)],
     ) -> Self {
-        let neighbours = neighbours_of(id, topology);
-        let layout = layout_for(&spec, &neighbours);
+        let layout = layout_for(coop.as_ref(), id, &spec, topology);
+        let holders = holders_of(coop.as_ref(), topology);
         let n = layout.n;
         let m_eq = NX * (spec.horizon + spec.period) + spec.period * spec.p() + NX;
         let m_in = coop.constraints(id, &layout).len();
@@ -154,7 +155,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             settings,
             layout,
             epoch: 0,
-            holders: holders_of(topology),
+            holders,
             prev: None,
             lambda: vec![0.0; m_eq],
             nu: vec![0.0; m_in],
@@ -233,33 +234,39 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     /// old ones belong to a consensus constraint that no longer exists. (The authors' code
     /// keeps the penalty and reuses multipliers that then belong to other variables.)
     pub fn set_topology(&mut self, epoch: u32, topology: &[(AgentId, Vec<AgentId>)]) {
-        let new_holders = holders_of(topology);
-        let neighbours = neighbours_of(self.id, topology);
-        let layout = layout_for(&self.spec, &neighbours);
+        let new_holders = holders_of(self.coop.as_ref(), topology);
+        let layout = layout_for(self.coop.as_ref(), self.id, &self.spec, topology);
         // The agent's own variables (everything up to the end of its output block) keep
         // their place; only the neighbour copies after them are re-laid out.
-        let (yt, ylen) = (self.layout.yt(), layout.y_len());
-        let own_end = yt + ylen;
-        let ylen = layout.copy_len();
+        let own_end = self.layout.yt() + layout.y_len();
         let mut gamma = vec![0.0; layout.n];
         let mut prev = self.prev.as_ref().map(|_| vec![0.0; layout.n]);
         gamma[..own_end].copy_from_slice(&self.gamma[..own_end]);
         if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
             p[..own_end].copy_from_slice(&old[..own_end]);
         }
-        if self.holders.get(&self.id) != new_holders.get(&self.id) {
-            for r in layout.own_shared() {
-                gamma[r].iter_mut().for_each(|g| *g = 0.0);
+        let same = |owner: AgentId, k: BlockKind| {
+            let kind_of = |h: &Holders| h.get(&owner).and_then(|m| m.get(&k)).cloned();
+            kind_of(&self.holders) == kind_of(&new_holders)
+        };
+        for k in layout.own_kinds() {
+            if !same(self.id, k) {
+                gamma[layout.own_range(k)].iter_mut().for_each(|g| *g = 0.0);
             }
         }
-        for &(j, start) in &layout.copies {
-            if let Some(old_start) = self.layout.copy(j) {
-                if self.holders.get(&j) == new_holders.get(&j) {
-                    gamma[start..start + ylen]
-                        .copy_from_slice(&self.gamma[old_start..old_start + ylen]);
+        for c in &layout.copies {
+            for &k in &c.kinds {
+                let (Some(new), Some(old)) = (
+                    layout.copy_range(c.owner, k),
+                    self.layout.copy_range(c.owner, k),
+                ) else {
+                    continue;
+                };
+                if same(c.owner, k) {
+                    gamma[new.clone()].copy_from_slice(&self.gamma[old.clone()]);
                 }
-                if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
-                    p[start..start + ylen].copy_from_slice(&old[old_start..old_start + ylen]);
+                if let (Some(p), Some(o)) = (prev.as_mut(), self.prev.as_ref()) {
+                    p[new].copy_from_slice(&o[old]);
                 }
             }
         }
@@ -460,29 +467,30 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         tr: &mut dyn Transport,
         wait: &mut f64,
     ) -> Result<(), TransportError> {
-        let (yt, ylen) = (lay.yt(), lay.y_len());
-        let states = lay.x(1)..lay.x(lay.horizon) + NX;
         let plan = Message {
             header: self.header(t, 0, 0),
             payload: Payload::Plan(Plan {
-                cooperation_output: w[yt..yt + ylen].to_vec(),
-                predicted_states: w[states.clone()].to_vec(),
+                cooperation_output: w[lay.own_range(BlockKind::Output)].to_vec(),
+                predicted_states: w[lay.own_range(BlockKind::States)].to_vec(),
             }),
         };
         for j in lay.neighbours() {
             tr.send(j, &plan)?;
         }
-        for &(j, start) in &lay.copies {
+        for c in &lay.copies {
+            let j = c.owner;
             let m = timed(wait, || tr.recv(self.key(j, Kind::Plan, t, 0, 0)))?;
             let Payload::Plan(p) = m.payload else {
                 unreachable!("key matched a plan")
             };
-            check_len(j, "plan", p.cooperation_output.len(), ylen)?;
-            w[start..start + ylen].copy_from_slice(&p.cooperation_output);
-            if lay.share_states {
-                check_len(j, "plan's states", p.predicted_states.len(), states.len())?;
-                let s = start + ylen;
-                w[s..s + states.len()].copy_from_slice(&p.predicted_states);
+            for &k in &c.kinds {
+                let r = lay.copy_range(j, k).expect("a kind of this copy");
+                let src = match k {
+                    BlockKind::Output => &p.cooperation_output,
+                    BlockKind::States => &p.predicted_states,
+                };
+                check_len(j, "plan block", src.len(), r.len())?;
+                w[r].copy_from_slice(src);
             }
         }
         Ok(())
@@ -528,86 +536,110 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         tr: &mut dyn Transport,
         wait: &mut f64,
     ) -> Result<(), TransportError> {
-        let clen = lay.copy_len();
-        for &(j, start) in &lay.copies {
+        for c in &lay.copies {
             let msg = Message {
                 header: self.header(t, l, k),
                 payload: Payload::Proposal(Proposal {
-                    to: j,
-                    values: w_local[start..start + clen].to_vec(),
+                    to: c.owner,
+                    values: w_local[c.start..c.start + lay.copy_len(c)].to_vec(),
                 }),
             };
-            tr.send(j, &msg)?;
+            tr.send(c.owner, &msg)?;
         }
+        // A neighbour proposes the blocks of mine it copies: those I copy of it.
         let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
-        for j in lay.neighbours() {
+        for c in &lay.copies {
+            let j = c.owner;
             let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
             let Payload::Proposal(p) = m.payload else {
                 unreachable!("key matched a proposal")
             };
-            check_len(j, "proposal", p.values.len(), clen)?;
+            check_len(j, "proposal", p.values.len(), lay.copy_len(c))?;
             proposals.insert(j, p.values);
         }
-        let own: Vec<f64> = lay
-            .own_shared()
-            .into_iter()
-            .flat_map(|r| w_local[r].iter().copied())
-            .collect();
-        let mut avg = vec![0.0; clen];
-        let holders = self.holders.get(&self.id);
-        let mut count = 0usize;
-        for h in holders.into_iter().flatten().copied().chain(
-            // Without a holder set (not in the topology) the agent holds its blocks alone.
-            holders.is_none().then_some(self.id),
-        ) {
-            let src: &[f64] = if h == self.id { &own } else { &proposals[&h] };
-            for (a, v) in avg.iter_mut().zip(src) {
-                *a += v;
+        // The value of my block `kind` in holder h's proposal.
+        let slice_of = |h: AgentId, kind: BlockKind| -> &[f64] {
+            let c = lay.copy_of(h).expect("a holder is a neighbour");
+            let mut at = 0;
+            for &kk in &c.kinds {
+                let len = lay.block_len(kk);
+                if kk == kind {
+                    return &proposals[&h][at..at + len];
+                }
+                at += len;
             }
-            count += 1;
-        }
-        let count = count as f64;
-        avg.iter_mut().for_each(|a| *a /= count);
-        let reply = Message {
-            header: self.header(t, l, k),
-            payload: Payload::Consensus(Consensus {
-                values: avg.clone(),
-            }),
+            unreachable!("a holder of a kind copies it")
         };
-        for j in lay.neighbours() {
-            tr.send(j, &reply)?;
+        let mut averages: BTreeMap<BlockKind, Vec<f64>> = BTreeMap::new();
+        for kind in lay.own_kinds() {
+            let own = &w_local[lay.own_range(kind)];
+            let mut avg = vec![0.0; own.len()];
+            let holders = self.holders.get(&self.id).and_then(|m| m.get(&kind));
+            let mut count = 0usize;
+            for h in holders.into_iter().flatten().copied().chain(
+                // Without a holder set (not in the topology) the agent holds it alone.
+                holders.is_none().then_some(self.id),
+            ) {
+                let src: &[f64] = if h == self.id { own } else { slice_of(h, kind) };
+                for (a, v) in avg.iter_mut().zip(src) {
+                    *a += v;
+                }
+                count += 1;
+            }
+            let count = count as f64;
+            avg.iter_mut().for_each(|a| *a /= count);
+            averages.insert(kind, avg);
+        }
+        for c in &lay.copies {
+            let values: Vec<f64> = c
+                .kinds
+                .iter()
+                .flat_map(|kind| averages[kind].iter().copied())
+                .collect();
+            let reply = Message {
+                header: self.header(t, l, k),
+                payload: Payload::Consensus(Consensus { values }),
+            };
+            tr.send(c.owner, &reply)?;
         }
         zbar.copy_from_slice(w_local);
-        let mut at = 0;
-        for r in lay.own_shared() {
-            let len = r.len();
-            zbar[r].copy_from_slice(&avg[at..at + len]);
-            at += len;
+        for (kind, avg) in &averages {
+            zbar[lay.own_range(*kind)].copy_from_slice(avg);
         }
-        for &(j, start) in &lay.copies {
+        for c in &lay.copies {
+            let j = c.owner;
             let m = timed(wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
-            let Payload::Consensus(c) = m.payload else {
+            let Payload::Consensus(cv) = m.payload else {
                 unreachable!("key matched a consensus")
             };
-            check_len(j, "consensus", c.values.len(), clen)?;
-            zbar[start..start + clen].copy_from_slice(&c.values);
+            let len = lay.copy_len(c);
+            check_len(j, "consensus", cv.values.len(), len)?;
+            zbar[c.start..c.start + len].copy_from_slice(&cv.values);
         }
         Ok(())
     }
 }
 
+/// Agent `me`'s layout in `topology`: its neighbours with the blocks the task copies.
 fn layout_for<const NX: usize, const NU: usize>(
+    task: &dyn CooperationObjective,
+    me: AgentId,
     spec: &MpcSpec<NX, NU>,
-    neighbours: &[AgentId],
+    topology: &[(AgentId, Vec<AgentId>)],
 ) -> Layout {
+    let neighbours: Vec<(AgentId, Vec<BlockKind>)> = neighbours_of(me, topology)
+        .into_iter()
+        .map(|j| (j, task.copied_blocks(me, j)))
+        .collect();
     let (nn, tt, p) = (spec.horizon, spec.period, spec.p());
-    Layout::new(nn, tt, NX, NU, p, neighbours, spec.share_states)
+    Layout::new(nn, tt, NX, NU, p, &neighbours)
 }
 
 /// The copies' index ranges, in layout order.
 fn copy_ranges(lay: &Layout) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
-    let clen = lay.copy_len();
-    lay.copies.iter().map(move |&(_, s)| s..s + clen)
+    lay.copies
+        .iter()
+        .map(|c| c.start..c.start + lay.copy_len(c))
 }
 
 /// The QP of one outer iteration at `w` with multipliers `lambda` (equalities) and `nu`
@@ -686,13 +718,24 @@ pub fn neighbours_of(id: AgentId, topology: &[(AgentId, Vec<AgentId>)]) -> Vec<A
         .unwrap_or_default()
 }
 
-fn holders_of(topology: &[(AgentId, Vec<AgentId>)]) -> BTreeMap<AgentId, BTreeSet<AgentId>> {
+/// Per owner and block kind, the agents holding it: the owner, and the neighbours whose
+/// task copies that kind of the owner's.
+type Holders = BTreeMap<AgentId, BTreeMap<BlockKind, BTreeSet<AgentId>>>;
+
+fn holders_of(task: &dyn CooperationObjective, topology: &[(AgentId, Vec<AgentId>)]) -> Holders {
     topology
         .iter()
         .map(|(a, n)| {
-            let mut s: BTreeSet<AgentId> = n.iter().copied().collect();
-            s.insert(*a);
-            (*a, s)
+            let mut by_kind: BTreeMap<BlockKind, BTreeSet<AgentId>> = BTreeMap::new();
+            by_kind.entry(BlockKind::Output).or_default().insert(*a);
+            for &j in n {
+                for k in task.copied_blocks(j, *a) {
+                    let set = by_kind.entry(k).or_default();
+                    set.insert(*a);
+                    set.insert(j);
+                }
+            }
+            (*a, by_kind)
         })
         .collect()
 }

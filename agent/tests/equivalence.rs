@@ -3,10 +3,13 @@
 //! convexification rule per agent, one QP per outer iteration).
 
 use dyncoop_agent::convexify::Convexifier;
-use dyncoop_agent::kinds::{satellites, synced_candidates};
+use dyncoop_agent::kinds::{satellites, synced_candidates, Setup};
+use dyncoop_agent::nlp::ObjectiveTerm;
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
+use dyncoop_agent::problem::{BlockKind, CooperationObjective, Layout};
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
+use dyncoop_protocol::scenario::TaskSpec;
 use dyncoop_protocol::Scenario;
 use std::time::Duration;
 
@@ -43,7 +46,10 @@ struct Outcome {
 }
 
 fn compare(s: &Scenario) -> Outcome {
-    let setup = satellites::setup(s);
+    compare_with(s, satellites::setup(s))
+}
+
+fn compare_with(s: &Scenario, setup: Setup<Satellite, 4, 2>) -> Outcome {
     let x0 = setup.initial_states(s);
 
     // Centralized: the same candidates with copies synchronized to the owners' outputs.
@@ -189,4 +195,56 @@ fn admm_with_active_set_backend_matches_centralized_works() {
     let mut sat = scenario(5, 47, 1, 200);
     sat.mpc.qp_backend = QpBackendKind::ActiveSet;
     check(&sat, "satellites N=T=47, active set");
+}
+
+/// The constellation's task, except that satellites 1 and 2 also copy each other's
+/// predicted states (which no term uses): neighbours holding different kinds of blocks.
+struct StatesBetweenOneAndTwo(satellites::Constellation);
+
+impl CooperationObjective for StatesBetweenOneAndTwo {
+    fn term(&self, me: u32, layout: &Layout) -> Box<dyn ObjectiveTerm> {
+        self.0.term(me, layout)
+    }
+    fn copied_blocks(&self, me: u32, of: u32) -> Vec<BlockKind> {
+        if me.min(of) == 1 && me.max(of) == 2 {
+            vec![BlockKind::Output, BlockKind::States]
+        } else {
+            vec![BlockKind::Output]
+        }
+    }
+}
+
+/// Shared blocks that differ per neighbour: satellite 2 copies the states of 1 but not of
+/// 3, so its own states have holders {1, 2} while its output has {1, 2, 3}. The extra
+/// copies change the iterates of ADMM, not its fixed point: the result still matches the
+/// centralized solve (which identifies every copy with its owner) as the plain task does.
+#[test]
+fn per_neighbour_blocks_match_centralized_works() {
+    let s = scenario(3, 10, 2, 300);
+    let mut setup = satellites::setup(&s);
+    let TaskSpec::Constellation {
+        spacing_deg,
+        weight,
+    } = s.task
+    else {
+        unreachable!()
+    };
+    setup.task = std::sync::Arc::new(StatesBetweenOneAndTwo(satellites::Constellation {
+        spacing: spacing_deg.to_radians(),
+        weight,
+    }));
+    let lay = setup.solvers(&s, 1)[1].layout().clone();
+    assert_eq!(
+        lay.copies[0].kinds,
+        vec![BlockKind::Output, BlockKind::States]
+    );
+    assert_eq!(lay.copies[1].kinds, vec![BlockKind::Output]);
+    let o = compare_with(&s, setup);
+    eprintln!("per-neighbour blocks: rel err {:e}", o.rel_err);
+    assert_eq!(o.fallbacks, 0);
+    assert!(
+        o.rel_err < 1e-6,
+        "decentralized vs centralized: {:e}",
+        o.rel_err
+    );
 }

@@ -132,18 +132,17 @@ pub fn synced_candidates<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         .collect();
     for i in 0..solvers.len() {
         let lay = solvers[i].layout().clone();
-        for &(j, start) in &lay.copies {
+        for c in &lay.copies {
             let o = solvers
                 .iter()
-                .position(|v| v.id() == j)
+                .position(|v| v.id() == c.owner)
                 .expect("neighbour in the team");
-            let src: Vec<f64> = solvers[o]
-                .layout()
-                .own_shared()
-                .into_iter()
-                .flat_map(|r| cands[o][r].to_vec())
+            let src: Vec<f64> = c
+                .kinds
+                .iter()
+                .flat_map(|&k| cands[o][solvers[o].layout().own_range(k)].to_vec())
                 .collect();
-            cands[i][start..start + lay.copy_len()].copy_from_slice(&src);
+            cands[i][c.start..c.start + lay.copy_len(c)].copy_from_slice(&src);
         }
     }
     cands

@@ -9,7 +9,7 @@
 
 use super::{integrator, settings, Setup};
 use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, RowFn, SmoothTerm};
-use crate::problem::{CooperationObjective, Layout, MpcSpec};
+use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec};
 use crate::sparse::Triplets;
 use dyncoop_dynamics::{DoubleIntegrator, Sampled, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, NarrowPathSpec, Scenario, TaskSpec};
@@ -74,6 +74,11 @@ impl ObjectiveTerm for HuberTerms {
 }
 
 impl CooperationObjective for NarrowPath {
+    /// The output and, for the collision rows, the predicted states.
+    fn copied_blocks(&self, _me: AgentId, _of: AgentId) -> Vec<BlockKind> {
+        vec![BlockKind::Output, BlockKind::States]
+    }
+
     /// `W_i = c_i·a·δ² Σ_τ (√(1 + ‖y_T(τ) − goal_i‖²/δ²) − 1)`: quadratic near the goal,
     /// `c_i·a·δ·‖y_T − goal_i‖` far from it.
     fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
@@ -110,12 +115,14 @@ impl CooperationObjective for NarrowPath {
                 &mut rows,
             );
         }
-        for &(j, start) in &layout.copies {
+        for c in &layout.copies {
+            let j = c.owner;
+            let theirs_y = layout.copy(j).expect("the output is always copied");
             for tau in 0..layout.period {
                 let own = layout.yt() + tau * layout.p;
                 rows.push(Self::apart(
                     own,
-                    start + tau * layout.p,
+                    theirs_y + tau * layout.p,
                     np.reference_collision_distance,
                 ));
             }
@@ -164,7 +171,6 @@ pub fn setup(s: &Scenario) -> Setup<DoubleIntegrator, 4, 2> {
         yt_ub: np.reference_output_max.clone(),
         period_offset: [0.0; 4],
         outputs: vec![0, 1],
-        share_states: true,
         // The authors apply the drop-curvature rule to satellites and quadrotors only.
         drop_curvature: false,
     };

@@ -89,7 +89,6 @@ pub fn setup(s: &Scenario) -> Setup<Satellite, 4, 2> {
         yt_ub: vec![f64::INFINITY],
         period_offset: [0.0, 2.0 * PI, 0.0, 0.0],
         outputs: vec![1],
-        share_states: false,
         drop_curvature: true,
     };
     Setup {
@@ -122,7 +121,8 @@ impl CooperationObjective for Constellation {
     fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
         let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
         let w = self.weight * layout.copies.len() as f64;
-        for &(j, start) in &layout.copies {
+        for c in &layout.copies {
+            let (j, start) = (c.owner, c.start);
             for k in 0..layout.y_len() {
                 let (yi, yj) = (layout.yt() + k, start + k);
                 let coeffs = if me < j {
