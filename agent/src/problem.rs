@@ -176,26 +176,6 @@ impl Layout {
         }
     }
 
-    /// The own shared block kinds, in order: the output always (consensus with itself
-    /// when nobody copies it), and whatever a neighbour copies (copying is symmetric).
-    pub fn own_kinds(&self) -> Vec<BlockKind> {
-        let mut kinds = vec![BlockKind::Output];
-        for c in &self.copies {
-            kinds.extend(c.kinds.iter().copied());
-        }
-        kinds.sort_unstable();
-        kinds.dedup();
-        kinds
-    }
-
-    /// The agent's own shared blocks, in [`own_kinds`](Self::own_kinds) order.
-    pub fn own_shared(&self) -> Vec<std::ops::Range<usize>> {
-        self.own_kinds()
-            .into_iter()
-            .map(|k| self.own_range(k))
-            .collect()
-    }
-
     /// The copy of neighbour `j`'s blocks.
     pub fn copy_of(&self, j: AgentId) -> Option<&CopyBlock> {
         self.copies.iter().find(|c| c.owner == j)
@@ -270,8 +250,9 @@ pub trait CooperationObjective: Send + Sync {
     fn constraints(&self, _me: AgentId, _layout: &Layout) -> Vec<IneqRow> {
         Vec::new()
     }
-    /// The blocks of neighbour `of` that agent `me` copies (the output by default). Must
-    /// be symmetric: `me` copies of `of` what `of` copies of `me`.
+    /// The blocks of neighbour `of` that agent `me` copies (the output by default). The
+    /// owner's shared blocks are what any neighbour copies; nothing requires `me` to
+    /// copy of `of` what `of` copies of `me`.
     fn copied_blocks(&self, _me: AgentId, _of: AgentId) -> Vec<BlockKind> {
         vec![BlockKind::Output]
     }

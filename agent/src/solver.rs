@@ -249,7 +249,13 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             let kind_of = |h: &Holders| h.get(&owner).and_then(|m| m.get(&k)).cloned();
             kind_of(&self.holders) == kind_of(&new_holders)
         };
-        for k in layout.own_kinds() {
+        // Own blocks whose holders changed, or that are no longer (or newly) shared, start
+        // from zero multipliers.
+        let mut kinds = own_kinds(&self.holders, self.id);
+        kinds.extend(own_kinds(&new_holders, self.id));
+        kinds.sort_unstable();
+        kinds.dedup();
+        for k in kinds {
             if !same(self.id, k) {
                 gamma[layout.own_range(k)].iter_mut().for_each(|g| *g = 0.0);
             }
@@ -431,7 +437,10 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 }
                 self.consensus(t, l, k, &lay, &w_local, &mut zbar, tr, &mut wait)?;
                 let mut residual = 0.0f64;
-                for range in lay.own_shared().into_iter().chain(copy_ranges(&lay)) {
+                let own = own_kinds(&self.holders, self.id)
+                    .into_iter()
+                    .map(|k| lay.own_range(k));
+                for range in own.chain(copy_ranges(&lay)) {
                     for i in range {
                         let r = w_local[i] - zbar[i];
                         self.gamma[i] += rho * r;
@@ -546,22 +555,26 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             };
             tr.send(c.owner, &msg)?;
         }
-        // A neighbour proposes the blocks of mine it copies: those I copy of it.
+        // A neighbour proposes the blocks of mine that it copies (its task's choice).
         let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
-        for c in &lay.copies {
-            let j = c.owner;
+        for j in lay.neighbours() {
             let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
             let Payload::Proposal(p) = m.payload else {
                 unreachable!("key matched a proposal")
             };
-            check_len(j, "proposal", p.values.len(), lay.copy_len(c))?;
+            let want: usize = self
+                .coop
+                .copied_blocks(j, self.id)
+                .iter()
+                .map(|&kk| lay.block_len(kk))
+                .sum();
+            check_len(j, "proposal", p.values.len(), want)?;
             proposals.insert(j, p.values);
         }
         // The value of my block `kind` in holder h's proposal.
         let slice_of = |h: AgentId, kind: BlockKind| -> &[f64] {
-            let c = lay.copy_of(h).expect("a holder is a neighbour");
             let mut at = 0;
-            for &kk in &c.kinds {
+            for kk in self.coop.copied_blocks(h, self.id) {
                 let len = lay.block_len(kk);
                 if kk == kind {
                     return &proposals[&h][at..at + len];
@@ -570,8 +583,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             }
             unreachable!("a holder of a kind copies it")
         };
+        let my_kinds = own_kinds(&self.holders, self.id);
         let mut averages: BTreeMap<BlockKind, Vec<f64>> = BTreeMap::new();
-        for kind in lay.own_kinds() {
+        for &kind in &my_kinds {
             let own = &w_local[lay.own_range(kind)];
             let mut avg = vec![0.0; own.len()];
             let holders = self.holders.get(&self.id).and_then(|m| m.get(&kind));
@@ -590,17 +604,19 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             avg.iter_mut().for_each(|a| *a /= count);
             averages.insert(kind, avg);
         }
-        for c in &lay.copies {
-            let values: Vec<f64> = c
-                .kinds
-                .iter()
-                .flat_map(|kind| averages[kind].iter().copied())
-                .collect();
-            let reply = Message {
-                header: self.header(t, l, k),
-                payload: Payload::Consensus(Consensus { values }),
-            };
-            tr.send(c.owner, &reply)?;
+        // One reply for every neighbour (the process transport publishes it once): the
+        // averages of all my shared kinds; each neighbour takes the kinds it copies.
+        let reply = Message {
+            header: self.header(t, l, k),
+            payload: Payload::Consensus(Consensus {
+                values: my_kinds
+                    .iter()
+                    .flat_map(|kind| averages[kind].iter().copied())
+                    .collect(),
+            }),
+        };
+        for j in lay.neighbours() {
+            tr.send(j, &reply)?;
         }
         zbar.copy_from_slice(w_local);
         for (kind, avg) in &averages {
@@ -612,9 +628,18 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             let Payload::Consensus(cv) = m.payload else {
                 unreachable!("key matched a consensus")
             };
-            let len = lay.copy_len(c);
-            check_len(j, "consensus", cv.values.len(), len)?;
-            zbar[c.start..c.start + len].copy_from_slice(&cv.values);
+            // The owner's reply holds all its shared kinds, in order.
+            let theirs = own_kinds(&self.holders, j);
+            let want: usize = theirs.iter().map(|&kk| lay.block_len(kk)).sum();
+            check_len(j, "consensus", cv.values.len(), want)?;
+            let mut at = 0;
+            for kk in theirs {
+                let len = lay.block_len(kk);
+                if let Some(r) = lay.copy_range(j, kk) {
+                    zbar[r].copy_from_slice(&cv.values[at..at + len]);
+                }
+                at += len;
+            }
         }
         Ok(())
     }
@@ -721,6 +746,14 @@ pub fn neighbours_of(id: AgentId, topology: &[(AgentId, Vec<AgentId>)]) -> Vec<A
 /// Per owner and block kind, the agents holding it: the owner, and the neighbours whose
 /// task copies that kind of the owner's.
 type Holders = BTreeMap<AgentId, BTreeMap<BlockKind, BTreeSet<AgentId>>>;
+
+/// The kinds of `owner`'s blocks that are shared (the output always), in order.
+fn own_kinds(holders: &Holders, owner: AgentId) -> Vec<BlockKind> {
+    holders
+        .get(&owner)
+        .map(|m| m.keys().copied().collect())
+        .unwrap_or_else(|| vec![BlockKind::Output])
+}
 
 fn holders_of(task: &dyn CooperationObjective, topology: &[(AgentId, Vec<AgentId>)]) -> Holders {
     topology

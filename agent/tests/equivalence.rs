@@ -4,9 +4,10 @@
 
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::kinds::{satellites, synced_candidates, Setup};
-use dyncoop_agent::nlp::ObjectiveTerm;
+use dyncoop_agent::nlp::{CostPart, ObjectiveTerm, Quadratic};
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
 use dyncoop_agent::problem::{BlockKind, CooperationObjective, Layout};
+use dyncoop_agent::sparse::Triplets;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::scenario::TaskSpec;
@@ -198,12 +199,42 @@ fn admm_with_active_set_backend_matches_centralized_works() {
 }
 
 /// The constellation's task, except that satellites 1 and 2 also copy each other's
-/// predicted states (which no term uses): neighbours holding different kinds of blocks.
+/// predicted states and satellite 1 prices its angle's distance to the copy of 2's at
+/// every predicted step: neighbours holding different kinds of blocks, with a term on the
+/// extra copy so that its consensus matters.
 struct StatesBetweenOneAndTwo(satellites::Constellation);
+
+struct Sum(Vec<Box<dyn ObjectiveTerm>>);
+
+impl ObjectiveTerm for Sum {
+    fn part(&self) -> CostPart {
+        CostPart::Cooperation
+    }
+    fn value(&self, z: &[f64]) -> f64 {
+        self.0.iter().map(|t| t.value(z)).sum()
+    }
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
+        self.0.iter().for_each(|t| t.add_gradient(z, g))
+    }
+    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
+        self.0.iter().for_each(|t| t.add_hessian(z, h))
+    }
+}
 
 impl CooperationObjective for StatesBetweenOneAndTwo {
     fn term(&self, me: u32, layout: &Layout) -> Box<dyn ObjectiveTerm> {
-        self.0.term(me, layout)
+        let mut terms = vec![self.0.term(me, layout)];
+        if me == 1 {
+            let mut q = Quadratic::new(CostPart::Cooperation, layout.n);
+            for k in 1..=layout.horizon {
+                let theirs = layout.copy_state(2, k).expect("1 copies 2's states") + 1;
+                // (θ̂₂(k) − θ₁(k) − 45°)², small next to the constellation's weight.
+                let coeffs = [(theirs, 1.0), (layout.x(k) + 1, -1.0)];
+                q.add_squared_residual(&coeffs, std::f64::consts::FRAC_PI_4, 0.01);
+            }
+            terms.push(Box::new(q));
+        }
+        Box::new(Sum(terms))
     }
     fn copied_blocks(&self, me: u32, of: u32) -> Vec<BlockKind> {
         if me.min(of) == 1 && me.max(of) == 2 {
@@ -215,9 +246,10 @@ impl CooperationObjective for StatesBetweenOneAndTwo {
 }
 
 /// Shared blocks that differ per neighbour: satellite 2 copies the states of 1 but not of
-/// 3, so its own states have holders {1, 2} while its output has {1, 2, 3}. The extra
-/// copies change the iterates of ADMM, not its fixed point: the result still matches the
-/// centralized solve (which identifies every copy with its owner) as the plain task does.
+/// 3, so its own states have holders {1, 2} while its output has {1, 2, 3}, and 1 prices
+/// its copy of 2's states. The result matches the centralized solve (which identifies
+/// every copy with its owner) as the plain task does; averaging the states wrongly, or not
+/// sending them back, moves the copy away from the owner's value and fails it.
 #[test]
 fn per_neighbour_blocks_match_centralized_works() {
     let s = scenario(3, 10, 2, 300);

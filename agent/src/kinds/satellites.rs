@@ -122,7 +122,7 @@ impl CooperationObjective for Constellation {
         let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
         let w = self.weight * layout.copies.len() as f64;
         for c in &layout.copies {
-            let (j, start) = (c.owner, c.start);
+            let (j, start) = (c.owner, layout.copy(c.owner).expect("the output is copied"));
             for k in 0..layout.y_len() {
                 let (yi, yj) = (layout.yt() + k, start + k);
                 let coeffs = if me < j {
