@@ -167,6 +167,29 @@ impl IneqRow {
     }
 }
 
+/// Several terms reported as one cost part.
+pub struct SumTerm {
+    /// The cost part.
+    pub part: CostPart,
+    /// The terms.
+    pub terms: Vec<Box<dyn ObjectiveTerm>>,
+}
+
+impl ObjectiveTerm for SumTerm {
+    fn part(&self) -> CostPart {
+        self.part
+    }
+    fn value(&self, z: &[f64]) -> f64 {
+        self.terms.iter().map(|t| t.value(z)).sum()
+    }
+    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
+        self.terms.iter().for_each(|t| t.add_gradient(z, g))
+    }
+    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
+        self.terms.iter().for_each(|t| t.add_hessian(z, h))
+    }
+}
+
 /// A smooth, non-quadratic objective term `f(z[vars])` (e.g. a Pseudo-Huber cost).
 #[derive(Clone)]
 pub struct SmoothTerm {

@@ -4,10 +4,9 @@
 
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::kinds::{satellites, synced_candidates, Setup};
-use dyncoop_agent::nlp::{CostPart, ObjectiveTerm, Quadratic};
+use dyncoop_agent::nlp::{CostPart, ObjectiveTerm, Quadratic, SumTerm};
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
 use dyncoop_agent::problem::{BlockKind, CooperationObjective, Layout};
-use dyncoop_agent::sparse::Triplets;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::scenario::TaskSpec;
@@ -204,23 +203,6 @@ fn admm_with_active_set_backend_matches_centralized_works() {
 /// extra copy so that its consensus matters.
 struct StatesBetweenOneAndTwo(satellites::Constellation);
 
-struct Sum(Vec<Box<dyn ObjectiveTerm>>);
-
-impl ObjectiveTerm for Sum {
-    fn part(&self) -> CostPart {
-        CostPart::Cooperation
-    }
-    fn value(&self, z: &[f64]) -> f64 {
-        self.0.iter().map(|t| t.value(z)).sum()
-    }
-    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
-        self.0.iter().for_each(|t| t.add_gradient(z, g))
-    }
-    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
-        self.0.iter().for_each(|t| t.add_hessian(z, h))
-    }
-}
-
 impl CooperationObjective for StatesBetweenOneAndTwo {
     fn term(&self, me: u32, layout: &Layout) -> Box<dyn ObjectiveTerm> {
         let mut terms = vec![self.0.term(me, layout)];
@@ -234,7 +216,10 @@ impl CooperationObjective for StatesBetweenOneAndTwo {
             }
             terms.push(Box::new(q));
         }
-        Box::new(Sum(terms))
+        Box::new(SumTerm {
+            part: CostPart::Cooperation,
+            terms,
+        })
     }
     fn copied_blocks(&self, me: u32, of: u32) -> Vec<BlockKind> {
         if me.min(of) == 1 && me.max(of) == 2 {

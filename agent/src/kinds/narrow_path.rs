@@ -8,9 +8,8 @@
 //! states (a shared block), which ADMM drives to agreement with the owner's.
 
 use super::{integrator, settings, Setup};
-use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, RowFn, SmoothTerm};
+use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, RowFn, SmoothTerm, SumTerm};
 use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec};
-use crate::sparse::Triplets;
 use dyncoop_dynamics::{DoubleIntegrator, Sampled, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, NarrowPathSpec, Scenario, TaskSpec};
 use dyncoop_protocol::AgentId;
@@ -56,23 +55,6 @@ impl NarrowPath {
     }
 }
 
-struct HuberTerms(Vec<SmoothTerm>);
-
-impl ObjectiveTerm for HuberTerms {
-    fn part(&self) -> CostPart {
-        CostPart::Cooperation
-    }
-    fn value(&self, z: &[f64]) -> f64 {
-        self.0.iter().map(|t| t.value(z)).sum()
-    }
-    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
-        self.0.iter().for_each(|t| t.add_gradient(z, g))
-    }
-    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
-        self.0.iter().for_each(|t| t.add_hessian(z, h))
-    }
-}
-
 impl CooperationObjective for NarrowPath {
     /// The output and, for the collision rows, the predicted states.
     fn copied_blocks(&self, _me: AgentId, _of: AgentId) -> Vec<BlockKind> {
@@ -92,14 +74,17 @@ impl CooperationObjective for NarrowPath {
         let terms = (0..layout.period)
             .map(|tau| {
                 let at = layout.yt() + tau * layout.p;
-                SmoothTerm {
+                Box::new(SmoothTerm {
                     part: CostPart::Cooperation,
                     vars: vec![at, at + 1],
                     f: f.clone(),
-                }
+                }) as Box<dyn ObjectiveTerm>
             })
             .collect();
-        Box::new(HuberTerms(terms))
+        Box::new(SumTerm {
+            part: CostPart::Cooperation,
+            terms,
+        })
     }
 
     fn constraints(&self, _me: AgentId, layout: &Layout) -> Vec<IneqRow> {
