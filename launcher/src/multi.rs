@@ -137,11 +137,13 @@ pub fn run_processes(
         dir.join("run.json"),
         serde_json::json!({ "run": run, "launcher_pid": std::process::id() }).to_string(),
     )?;
+    let ns = RunNamespace::for_run(run);
+    // Before any clean-up of dead nodes, which may reach iceoryx2's global configuration.
+    ns.install_global_config();
     let stale = RunNamespace::clean_stale_runs();
     if stale > 0 {
         tracing::info!(stale, "removed shared memory of dead runs");
     }
-    let ns = RunNamespace::for_run(run);
     ns.remove_all();
     let result = supervise(&Ctx {
         s,

@@ -75,6 +75,38 @@ impl RunNamespace {
         Ok(c)
     }
 
+    /// Make this namespace's configuration iceoryx2's process-wide one (once per process).
+    ///
+    /// iceoryx2 falls back to its global configuration on a few internal paths (cleaning
+    /// up a dead node whose details cannot be read); left unset, it then searches for a
+    /// config file and prints "No config file was loaded" on stderr. iceoryx2 takes a global
+    /// configuration only from a file, so the one made here in code is written to the
+    /// namespace's root folder first. A failure is logged and changes nothing else.
+    pub fn install_global_config(&self) {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            let path = format!("{}iceoryx2.toml", self.root);
+            let written = self
+                .config()
+                .map_err(|e| e.to_string())
+                .and_then(|c| toml::to_string(&c).map_err(|e| e.to_string()))
+                .and_then(|text| {
+                    std::fs::create_dir_all(&self.root)
+                        .and_then(|()| std::fs::write(&path, text))
+                        .map_err(|e| e.to_string())
+                });
+            let installed = written.and_then(|()| {
+                let file = FilePath::new(path.as_bytes()).map_err(|e| format!("{e:?}"))?;
+                Config::setup_global_config_from_file(&file)
+                    .map(|_| ())
+                    .map_err(|e| format!("{e:?}"))
+            });
+            if let Err(e) = installed {
+                tracing::debug!(error = %e, "iceoryx2's global configuration was not installed");
+            }
+        });
+    }
+
     /// The namespace with this prefix (as found under `/tmp/dyncoop`).
     pub fn from_prefix(prefix: &str) -> Self {
         Self {
@@ -158,6 +190,7 @@ pub struct Endpoint {
 impl Endpoint {
     /// Create the endpoint `name` (e.g. `agent-3`, `plant`, `launcher`) in `ns`.
     pub fn new(ns: &RunNamespace, name: &str) -> Result<Self, IpcError> {
+        ns.install_global_config();
         let c = ns.config()?;
         let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(err("node name"))?)
@@ -326,5 +359,27 @@ impl ParentWatch {
 impl Default for ParentWatch {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// After the first endpoint of a process, iceoryx2's global configuration is a
+    /// dyncoop namespace's (so its internal fall-backs never look for a config file).
+    #[test]
+    fn an_endpoint_installs_its_namespace_config_as_the_global_one_works() {
+        let ns = RunNamespace::for_run(0x00c0_f1f0 ^ u64::from(std::process::id()));
+        let ep = Endpoint::new(&ns, "config-check").unwrap();
+        let global = Config::global_config();
+        let prefix = String::from_utf8_lossy(global.global.prefix.as_bytes()).to_string();
+        assert!(prefix.starts_with("dc"), "global prefix {prefix:?}");
+        assert_eq!(
+            global.defaults.publish_subscribe.max_subscribers,
+            MAX_SUBSCRIBERS
+        );
+        drop(ep);
+        ns.remove_all();
     }
 }
