@@ -377,6 +377,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             linearize_time: 0.0,
         };
         let rho = self.settings.rho;
+        let plan = self.consensus_plan(&lay);
         let mut q = vec![0.0; n];
         let mut y_guess = Vec::with_capacity(self.lambda.len() + self.nu.len());
         for l in 0..self.settings.sqp_iterations {
@@ -435,13 +436,10 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     report.qp_fallbacks += 1;
                     w_local.copy_from_slice(&candidate);
                 }
-                self.consensus(t, l, k, &lay, &w_local, &mut zbar, tr, &mut wait)?;
+                self.consensus(t, l, k, &lay, &plan, &w_local, &mut zbar, tr, &mut wait)?;
                 let mut residual = 0.0f64;
-                let own = own_kinds(&self.holders, self.id)
-                    .into_iter()
-                    .map(|k| lay.own_range(k));
-                for range in own.chain(copy_ranges(&lay)) {
-                    for i in range {
+                for range in &plan.shared {
+                    for i in range.clone() {
                         let r = w_local[i] - zbar[i];
                         self.gamma[i] += rho * r;
                         residual = residual.max(r.abs());
@@ -530,9 +528,90 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.qp.set_active_set(st);
     }
 
-    /// Consensus, owner-based: holders send me their copies of my blocks, I average (in
-    /// ascending id order, so every run sums identically) and reply; `zbar` becomes the
-    /// local solution with every shared block replaced by its average.
+    /// Where every value of the consensus exchange comes from and goes to, for this
+    /// step's layout and holders (they change only between steps).
+    fn consensus_plan(&self, lay: &Layout) -> ConsensusPlan {
+        let neighbours = lay.neighbours();
+        // Where my block `kind` sits in neighbour j's proposal (what j's task copies of me).
+        let offset_in = |j: AgentId, kind: BlockKind| -> Option<usize> {
+            let mut at = 0;
+            for kk in self.coop.copied_blocks(j, self.id) {
+                if kk == kind {
+                    return Some(at);
+                }
+                at += lay.block_len(kk);
+            }
+            None
+        };
+        let proposal_len = neighbours
+            .iter()
+            .map(|&j| {
+                let kinds = self.coop.copied_blocks(j, self.id);
+                kinds.iter().map(|&kk| lay.block_len(kk)).sum()
+            })
+            .collect();
+        let mut own = Vec::new();
+        let mut reply_len = 0;
+        for kind in own_kinds(&self.holders, self.id) {
+            let range = lay.own_range(kind);
+            let holders = self.holders.get(&self.id).and_then(|m| m.get(&kind));
+            // In ascending id order, so every run sums identically; without a holder set
+            // (not in the topology) the agent holds the block alone.
+            let sources = holders
+                .into_iter()
+                .flatten()
+                .copied()
+                .chain(holders.is_none().then_some(self.id))
+                .map(|h| {
+                    if h == self.id {
+                        Source::Own
+                    } else {
+                        let at = neighbours.iter().position(|&j| j == h);
+                        let (Some(from), Some(offset)) = (at, offset_in(h, kind)) else {
+                            unreachable!("a holder of a kind is a neighbour that copies it")
+                        };
+                        Source::Proposal { from, offset }
+                    }
+                })
+                .collect();
+            reply_len += range.len();
+            own.push(OwnBlock { range, sources });
+        }
+        // The owner's reply holds all its shared kinds, in order; a copy takes its kinds.
+        let replies = lay
+            .copies
+            .iter()
+            .map(|c| {
+                let mut at = 0;
+                let mut pieces = Vec::new();
+                for kk in own_kinds(&self.holders, c.owner) {
+                    let len = lay.block_len(kk);
+                    if let Some(r) = lay.copy_range(c.owner, kk) {
+                        pieces.push((at, r));
+                    }
+                    at += len;
+                }
+                Reply { len: at, pieces }
+            })
+            .collect();
+        let shared = own
+            .iter()
+            .map(|b: &OwnBlock| b.range.clone())
+            .chain(copy_ranges(lay))
+            .collect();
+        ConsensusPlan {
+            neighbours,
+            proposal_len,
+            own,
+            reply_len,
+            replies,
+            shared,
+        }
+    }
+
+    /// Consensus, owner-based: holders send me their copies of my blocks, I average and
+    /// reply; `zbar` becomes the local solution with every shared block replaced by its
+    /// average.
     #[allow(clippy::too_many_arguments)]
     fn consensus(
         &self,
@@ -540,6 +619,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         l: usize,
         k: usize,
         lay: &Layout,
+        plan: &ConsensusPlan,
         w_local: &[f64],
         zbar: &mut [f64],
         tr: &mut dyn Transport,
@@ -555,94 +635,103 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             };
             tr.send(c.owner, &msg)?;
         }
-        // A neighbour proposes the blocks of mine that it copies (its task's choice).
-        let mut proposals: BTreeMap<AgentId, Vec<f64>> = BTreeMap::new();
-        for j in lay.neighbours() {
+        let mut proposals = Vec::with_capacity(plan.neighbours.len());
+        for (&j, &want) in plan.neighbours.iter().zip(&plan.proposal_len) {
             let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
             let Payload::Proposal(p) = m.payload else {
                 unreachable!("key matched a proposal")
             };
-            let want: usize = self
-                .coop
-                .copied_blocks(j, self.id)
-                .iter()
-                .map(|&kk| lay.block_len(kk))
-                .sum();
             check_len(j, "proposal", p.values.len(), want)?;
-            proposals.insert(j, p.values);
-        }
-        // The value of my block `kind` in holder h's proposal.
-        let slice_of = |h: AgentId, kind: BlockKind| -> &[f64] {
-            let mut at = 0;
-            for kk in self.coop.copied_blocks(h, self.id) {
-                let len = lay.block_len(kk);
-                if kk == kind {
-                    return &proposals[&h][at..at + len];
-                }
-                at += len;
-            }
-            unreachable!("a holder of a kind copies it")
-        };
-        let my_kinds = own_kinds(&self.holders, self.id);
-        let mut averages: BTreeMap<BlockKind, Vec<f64>> = BTreeMap::new();
-        for &kind in &my_kinds {
-            let own = &w_local[lay.own_range(kind)];
-            let mut avg = vec![0.0; own.len()];
-            let holders = self.holders.get(&self.id).and_then(|m| m.get(&kind));
-            let mut count = 0usize;
-            for h in holders.into_iter().flatten().copied().chain(
-                // Without a holder set (not in the topology) the agent holds it alone.
-                holders.is_none().then_some(self.id),
-            ) {
-                let src: &[f64] = if h == self.id { own } else { slice_of(h, kind) };
-                for (a, v) in avg.iter_mut().zip(src) {
-                    *a += v;
-                }
-                count += 1;
-            }
-            let count = count as f64;
-            avg.iter_mut().for_each(|a| *a /= count);
-            averages.insert(kind, avg);
+            proposals.push(p.values);
         }
         // One reply for every neighbour (the process transport publishes it once): the
         // averages of all my shared kinds; each neighbour takes the kinds it copies.
-        let reply = Message {
-            header: self.header(t, l, k),
-            payload: Payload::Consensus(Consensus {
-                values: my_kinds
-                    .iter()
-                    .flat_map(|kind| averages[kind].iter().copied())
-                    .collect(),
-            }),
-        };
-        for j in lay.neighbours() {
-            tr.send(j, &reply)?;
+        let mut values = vec![0.0; plan.reply_len];
+        let mut at = 0;
+        for b in &plan.own {
+            let avg = &mut values[at..at + b.range.len()];
+            for src in &b.sources {
+                let src: &[f64] = match *src {
+                    Source::Own => &w_local[b.range.clone()],
+                    Source::Proposal { from, offset } => {
+                        &proposals[from][offset..offset + b.range.len()]
+                    }
+                };
+                for (a, v) in avg.iter_mut().zip(src) {
+                    *a += v;
+                }
+            }
+            let count = b.sources.len() as f64;
+            avg.iter_mut().for_each(|a| *a /= count);
+            at += b.range.len();
         }
         zbar.copy_from_slice(w_local);
-        for (kind, avg) in &averages {
-            zbar[lay.own_range(*kind)].copy_from_slice(avg);
+        let mut at = 0;
+        for b in &plan.own {
+            zbar[b.range.clone()].copy_from_slice(&values[at..at + b.range.len()]);
+            at += b.range.len();
         }
-        for c in &lay.copies {
+        let reply = Message {
+            header: self.header(t, l, k),
+            payload: Payload::Consensus(Consensus { values }),
+        };
+        for &j in &plan.neighbours {
+            tr.send(j, &reply)?;
+        }
+        for (c, reply) in lay.copies.iter().zip(&plan.replies) {
             let j = c.owner;
             let m = timed(wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
             let Payload::Consensus(cv) = m.payload else {
                 unreachable!("key matched a consensus")
             };
-            // The owner's reply holds all its shared kinds, in order.
-            let theirs = own_kinds(&self.holders, j);
-            let want: usize = theirs.iter().map(|&kk| lay.block_len(kk)).sum();
-            check_len(j, "consensus", cv.values.len(), want)?;
-            let mut at = 0;
-            for kk in theirs {
-                let len = lay.block_len(kk);
-                if let Some(r) = lay.copy_range(j, kk) {
-                    zbar[r].copy_from_slice(&cv.values[at..at + len]);
-                }
-                at += len;
+            check_len(j, "consensus", cv.values.len(), reply.len)?;
+            for (at, r) in &reply.pieces {
+                zbar[r.clone()].copy_from_slice(&cv.values[*at..*at + r.len()]);
             }
         }
         Ok(())
     }
+}
+
+/// The consensus exchange of one step, worked out once (see [`AgentSolver::step`]).
+struct ConsensusPlan {
+    /// Neighbours, in the layout's order (proposals are received in it).
+    neighbours: Vec<AgentId>,
+    /// Length of each neighbour's proposal.
+    proposal_len: Vec<usize>,
+    /// My shared blocks and the values averaged into each.
+    own: Vec<OwnBlock>,
+    /// Length of my reply (all my shared blocks).
+    reply_len: usize,
+    /// Per copy: its owner's reply.
+    replies: Vec<Reply>,
+    /// Every shared entry's range: my blocks, then the copies (the dual update's).
+    shared: Vec<std::ops::Range<usize>>,
+}
+
+/// A neighbour's consensus reply as I read it.
+struct Reply {
+    /// Its length (all the owner's shared blocks).
+    len: usize,
+    /// (offset in it, my copy's range) of each block I copy.
+    pieces: Vec<(usize, std::ops::Range<usize>)>,
+}
+
+/// One of my shared blocks.
+struct OwnBlock {
+    range: std::ops::Range<usize>,
+    /// Its holders' values, in ascending holder id.
+    sources: Vec<Source>,
+}
+
+/// Where a holder's value of one of my blocks is.
+enum Source {
+    Own,
+    /// In the proposal of neighbour number `from`, at `offset`.
+    Proposal {
+        from: usize,
+        offset: usize,
+    },
 }
 
 /// Agent `me`'s layout in `topology`: its neighbours with the blocks the task copies.
