@@ -232,51 +232,41 @@ fn value(vars: &[usize], f: &RowFn, z: &[f64]) -> f64 {
 }
 
 /// Value, gradient (per argument) and the upper triangle of the Hessian (pairs `a ≤ b` in
-/// row-major order) of `f(z[vars])`, one hyper-dual evaluation per pair.
+/// row-major order) of `f(z[vars])`: one hyper-dual evaluation per pair, or per argument
+/// without the Hessian.
 fn derivatives(
     vars: &[usize],
     f: &RowFn,
     z: &[f64],
     want_hessian: bool,
 ) -> (f64, Vec<f64>, Vec<f64>) {
-    {
-        let k = vars.len();
-        let seeded = |a: usize, b: usize| -> HyperDual64 {
-            let args: Vec<HyperDual64> = (0..k)
-                .map(|c| {
-                    HyperDual64::new(
-                        z[vars[c]],
-                        if c == a { 1.0 } else { 0.0 },
-                        if c == b { 1.0 } else { 0.0 },
-                        0.0,
-                    )
-                })
-                .collect();
-            f(&args)
-        };
-        let mut value = 0.0;
-        let mut grad = vec![0.0; k];
-        let mut hess = Vec::with_capacity(k * (k + 1) / 2);
-        for a in 0..k {
-            for b in a..k {
-                if !want_hessian && b > a {
-                    continue;
-                }
-                let d = seeded(a, b);
-                value = d.re;
-                if a == b {
-                    grad[a] = d.eps1;
-                }
-                if want_hessian {
-                    hess.push(d.eps1eps2);
-                }
+    let k = vars.len();
+    let mut args: Vec<HyperDual64> = vars.iter().map(|&i| HyperDual64::from_re(z[i])).collect();
+    if k == 0 {
+        return (f(&args).re, Vec::new(), Vec::new());
+    }
+    let mut value = 0.0;
+    let mut grad = vec![0.0; k];
+    let mut hess = Vec::with_capacity(if want_hessian { k * (k + 1) / 2 } else { 0 });
+    for a in 0..k {
+        let last = if want_hessian { k } else { a + 1 };
+        for b in a..last {
+            // Seed ε₁ on argument a and ε₂ on b; the rest are plain values.
+            args[a].eps1 = 1.0;
+            args[b].eps2 = 1.0;
+            let d = f(&args);
+            args[a].eps1 = 0.0;
+            args[b].eps2 = 0.0;
+            value = d.re;
+            if a == b {
+                grad[a] = d.eps1;
+            }
+            if want_hessian {
+                hess.push(d.eps1eps2);
             }
         }
-        if k == 0 {
-            value = f(&[]).re;
-        }
-        (value, grad, hess)
     }
+    (value, grad, hess)
 }
 
 /// One agent's local NLP.
