@@ -597,11 +597,13 @@ pub fn slack_form(data: &QpData) -> QpData {
 
 impl<B: QpBackend> QpBackend for InequalityRows<B> {
     fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
-        validate(data)?;
         (self.n, self.m_eq, self.m_in) = (data.q.len(), data.b_eq.len(), data.m_in());
-        if self.m_in == 0 {
+        let no_rows = self.m_in == 0 && data.u_in.is_empty() && data.a_in.rows == 0;
+        if no_rows {
+            // The inner backend validates the data itself.
             return self.inner.setup(data);
         }
+        validate(data)?;
         let slack = slack_form(data);
         self.q.clone_from(&slack.q);
         self.inner.setup(&slack)
