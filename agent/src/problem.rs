@@ -130,34 +130,27 @@ impl Layout {
         nb.sort_by_key(|(j, _)| *j);
         nb.dedup_by_key(|(j, _)| *j);
         let own_end = horizon * (nu + nx) + period * (nu + nx + p);
-        let len = |k: &BlockKind| match k {
-            BlockKind::Output => period * p,
-            BlockKind::States => horizon * nx,
-        };
-        let mut at = own_end;
-        let copies = nb
-            .into_iter()
-            .map(|(owner, mut kinds)| {
-                kinds.sort_unstable();
-                kinds.dedup();
-                let start = at;
-                at += kinds.iter().map(len).sum::<usize>();
-                CopyBlock {
-                    owner,
-                    start,
-                    kinds,
-                }
-            })
-            .collect();
-        Self {
+        let mut layout = Self {
             horizon,
             period,
             nx,
             nu,
             p,
-            n: at,
-            copies,
+            n: own_end,
+            copies: Vec::with_capacity(nb.len()),
+        };
+        for (owner, mut kinds) in nb {
+            kinds.sort_unstable();
+            kinds.dedup();
+            let start = layout.n;
+            layout.n += kinds.iter().map(|&k| layout.block_len(k)).sum::<usize>();
+            layout.copies.push(CopyBlock {
+                owner,
+                start,
+                kinds,
+            });
         }
+        layout
     }
 
     /// Length of a block of `kind`.

@@ -4,7 +4,6 @@
 use super::{integrator, settings, Setup};
 use crate::nlp::{CostPart, ObjectiveTerm, Quadratic};
 use crate::problem::{CooperationObjective, Layout, MpcSpec};
-use crate::sparse::Triplets;
 use dyncoop_dynamics::{Sampled, Satellite, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, Scenario, TaskSpec};
 use dyncoop_protocol::AgentId;
@@ -113,10 +112,6 @@ pub struct Constellation {
     pub weight: f64,
 }
 
-struct ConstellationTerm {
-    quad: Quadratic,
-}
-
 impl CooperationObjective for Constellation {
     fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
         let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
@@ -133,21 +128,6 @@ impl CooperationObjective for Constellation {
                 quad.add_squared_residual(&coeffs, self.spacing, w);
             }
         }
-        Box::new(ConstellationTerm { quad })
-    }
-}
-
-impl ObjectiveTerm for ConstellationTerm {
-    fn part(&self) -> CostPart {
-        CostPart::Cooperation
-    }
-    fn value(&self, z: &[f64]) -> f64 {
-        self.quad.value(z)
-    }
-    fn add_gradient(&self, z: &[f64], g: &mut [f64]) {
-        self.quad.add_gradient(z, g)
-    }
-    fn add_hessian(&self, z: &[f64], h: &mut Triplets) {
-        self.quad.add_hessian(z, h)
+        Box::new(quad)
     }
 }
