@@ -14,7 +14,6 @@ pub mod traffic;
 use anyhow::Context;
 use dyncoop_agent::kinds::{with_kind, Model, Setup, WithKind};
 use dyncoop_agent::team::Team;
-use dyncoop_plant_sim::record::{record_step, AgentStep};
 use dyncoop_protocol::{AgentId, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet};
@@ -205,26 +204,17 @@ fn closed_loop_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         let t0 = Instant::now();
         let reports = team.step(t, &x0).with_context(|| format!("step {t}"))?;
         let wall = t0.elapsed().as_secs_f64();
-        let mut contrib = BTreeMap::new();
-        for (id, r) in team.ids().into_iter().zip(&reports) {
-            let u = scaling.input_to_si(&SVector::<f64, NU>::from_column_slice(&r.u0));
-            contrib.insert(id, (u, r.stats()));
-        }
-        let rows: BTreeMap<AgentId, _> = contrib
-            .iter()
-            .map(|(id, (u, _))| (*id, (states[id], *u)))
-            .collect();
-        let inputs: BTreeMap<_, _> = contrib.iter().map(|(id, (u, _))| (*id, *u)).collect();
-        let contrib: BTreeMap<_, _> = contrib
+        let inputs: BTreeMap<AgentId, _> = team
+            .ids()
             .into_iter()
-            .map(|(id, (u, stats))| {
-                let x = states[&id].as_slice().to_vec();
-                let u = u.as_slice().to_vec();
-                (id, AgentStep { x, u, stats })
+            .zip(&reports)
+            .map(|(id, r)| {
+                let u = scaling.input_to_si(&SVector::<f64, NU>::from_column_slice(&r.u0));
+                (id, (u, r.stats()))
             })
             .collect();
-        let rec = record_step(t, wall, &contrib, c);
-        csv.write_step(t, &rows)?;
+        let rec = plant.record(t, wall, &inputs, &mut csv, c)?;
+        let inputs = inputs.into_iter().map(|(id, (u, _))| (id, u)).collect();
         plant.step(t, &inputs)?;
         summary.qp_fallbacks += rec.qp_fallbacks as u64;
         summary.qp_backend_fallbacks += rec.qp_backend_fallbacks as u64;

@@ -70,6 +70,35 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Plant<M, NX, NU> {
         self.states.remove(&id);
     }
 
+    /// Write step `t` to `csv` (each vehicle's state at the step and the input it gets)
+    /// and return the step's record; the plant is not advanced (see [`Plant::step`]).
+    pub fn record(
+        &self,
+        t: u32,
+        wall_time_s: f64,
+        inputs: &BTreeMap<AgentId, (SVector<f64, NU>, dyncoop_protocol::StepStats)>,
+        csv: &mut TrajectoryWriter,
+        c: &dyncoop_protocol::scenario::ConstraintSpec,
+    ) -> Result<record::StepRecord, PlantError> {
+        let mut rows = BTreeMap::new();
+        let mut steps = BTreeMap::new();
+        for (&id, (u, stats)) in inputs {
+            let x = *self.states.get(&id).ok_or(PlantError::UnknownAgent(id))?;
+            rows.insert(id, (x, *u));
+            let (x, u) = (x.as_slice().to_vec(), u.as_slice().to_vec());
+            steps.insert(
+                id,
+                record::AgentStep {
+                    x,
+                    u,
+                    stats: *stats,
+                },
+            );
+        }
+        csv.write_step(t, &rows)?;
+        Ok(record::record_step(t, wall_time_s, &steps, c))
+    }
+
     /// Advance every live vehicle by one sampling period with its input held constant.
     pub fn step(
         &mut self,

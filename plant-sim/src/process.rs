@@ -1,7 +1,6 @@
 //! The plant process: publishes measurements, collects the live agents' inputs, integrates,
 //! and records every step to disk as it goes (`trajectories.csv`, `steps.jsonl`).
 
-use crate::record::{record_step, AgentStep};
 use crate::{Plant, PlantError};
 use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Satellite};
 use dyncoop_protocol::agent_name;
@@ -265,40 +264,25 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> PlantRun<'_, M, NX, 
         wall: f64,
         got: &BTreeMap<AgentId, (u32, Actuation)>,
     ) -> Result<(), PlantProcessError> {
-        let states = self.plant.states().clone();
-        let contrib: BTreeMap<AgentId, AgentStep> = self
+        let inputs: BTreeMap<AgentId, _> = self
             .st
             .live
             .iter()
             .map(|a| {
                 let act = &got[a].1;
-                let x = states[a].as_slice().to_vec();
-                (
-                    *a,
-                    AgentStep {
-                        x,
-                        u: act.input.clone(),
-                        stats: act.stats,
-                    },
-                )
+                (*a, (SVector::from_column_slice(&act.input), act.stats))
             })
             .collect();
-        let rec = record_step(t, wall, &contrib, &self.scenario.constraints);
-        let inputs: BTreeMap<AgentId, SVector<f64, NU>> = contrib
-            .iter()
-            .map(|(id, a)| (*id, SVector::from_column_slice(&a.u)))
-            .collect();
-        let rows: BTreeMap<_, _> = inputs
-            .iter()
-            .map(|(id, u)| (*id, (states[id], *u)))
-            .collect();
-        self.csv.write_step(t, &rows)?;
+        let rec = self
+            .plant
+            .record(t, wall, &inputs, &mut self.csv, &self.scenario.constraints)?;
         writeln!(
             self.jsonl,
             "{}",
             serde_json::to_string(&rec).expect("record serializes")
         )?;
         self.jsonl.flush()?;
+        let inputs = inputs.into_iter().map(|(a, (u, _))| (a, u)).collect();
         self.plant.step(t, &inputs)?;
         Ok(())
     }
