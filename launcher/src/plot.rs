@@ -30,10 +30,20 @@ pub struct Figure {
     pub log_y: bool,
     /// A horizontal reference line (value, label).
     pub reference: Option<(f64, String)>,
-    /// Filled regions drawn under the series (label, closed polygon).
-    pub shapes: Vec<(String, Vec<(f64, f64)>)>,
+    /// Regions drawn under the series; shapes with the same label share a legend entry.
+    pub shapes: Vec<Shape>,
     /// Fixed axis ranges `(x0, x1, y0, y1)` instead of the data's.
     pub view: Option<(f64, f64, f64, f64)>,
+}
+
+/// A closed polygon drawn filled or as a dashed outline.
+pub struct Shape {
+    /// Legend label.
+    pub label: String,
+    /// The polygon.
+    pub points: Vec<(f64, f64)>,
+    /// Filled (else a dashed outline).
+    pub filled: bool,
 }
 
 impl Figure {
@@ -244,13 +254,17 @@ pub fn narrow_path_figures(
         ));
     }
     let (a, e) = (np.wall_half_length, np.wall_exponent);
-    for c in [np.wall_offset, -np.wall_offset] {
-        paths.shapes.push(("wall".into(), superellipse(a, c, e)));
-    }
-    for c in [np.reference_wall_offset, -np.reference_wall_offset] {
-        paths
-            .shapes
-            .push(("wall on the reference".into(), superellipse(a, c, e)));
+    for (label, offset, filled) in [
+        ("wall", np.wall_offset, true),
+        ("wall on the reference", np.reference_wall_offset, false),
+    ] {
+        for c in [offset, -offset] {
+            paths.shapes.push(Shape {
+                label: label.into(),
+                points: superellipse(a, c, e),
+                filled,
+            });
+        }
     }
     let x_max = paths
         .series
@@ -379,25 +393,23 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
                 .y_label_formatter(&fmt)
                 .draw()
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
-            for (k, (label, poly)) in f.shapes.iter().enumerate() {
-                // The first of each label is filled, the others (a second kind) outlined.
-                let first = f.shapes.iter().position(|(l, _)| l == label) == Some(k);
-                let solid = f.shapes[0].0 == *label;
+            for (k, shape) in f.shapes.iter().enumerate() {
                 let grey = RGBColor(150, 150, 150);
-                let style = if solid {
+                let style = if shape.filled {
                     grey.mix(0.5).filled()
                 } else {
                     grey.stroke_width(1)
                 };
-                if solid {
-                    c.draw_series(std::iter::once(Polygon::new(poly.clone(), style)))
+                if shape.filled {
+                    let polygon = Polygon::new(shape.points.clone(), style);
+                    c.draw_series(std::iter::once(polygon))
                         .map_err(|e| anyhow::anyhow!("{e}"))?;
                 } else {
-                    c.draw_series(DashedLineSeries::new(poly.iter().copied(), 4, 3, style))
-                        .map_err(|e| anyhow::anyhow!("{e}"))?;
+                    let outline = DashedLineSeries::new(shape.points.iter().copied(), 4, 3, style);
+                    c.draw_series(outline).map_err(|e| anyhow::anyhow!("{e}"))?;
                 }
-                if first {
-                    legend.push((label.clone(), style, solid));
+                if f.shapes[..k].iter().all(|other| other.label != shape.label) {
+                    legend.push((shape.label.clone(), style, shape.filled));
                 }
             }
             for &e in &f.events {
