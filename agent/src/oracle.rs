@@ -31,6 +31,21 @@ pub struct OracleAgent<'a, M, const NX: usize, const NU: usize> {
     pub convexifier: Convexifier,
 }
 
+impl<'a, M: Dynamics<NX, NU>, const NX: usize, const NU: usize> OracleAgent<'a, M, NX, NU> {
+    /// Agent `id` at the start of a step: iterate `w`, zero multipliers.
+    pub fn start(id: AgentId, nlp: &'a Nlp<M, NX, NU>, layout: &'a Layout, w: Vec<f64>) -> Self {
+        Self {
+            id,
+            nlp,
+            layout,
+            w,
+            lambda: vec![0.0; nlp.m_eq()],
+            nu: vec![0.0; nlp.m_in()],
+            convexifier: Convexifier::default(),
+        }
+    }
+}
+
 /// Run `iterations` SQP iterations of the stacked problem; updates every agent's `w`,
 /// `lambda` and `nu`. Returns the QP status of each iteration.
 ///

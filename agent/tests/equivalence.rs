@@ -2,7 +2,6 @@
 //! equals the centralized SQP of the same stacked problem (same warm start, same
 //! convexification rule per agent, one QP per outer iteration).
 
-use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::kinds::{satellites, synced_candidates, Setup};
 use dyncoop_agent::nlp::{CostPart, ObjectiveTerm, Quadratic, SumTerm};
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
@@ -56,19 +55,10 @@ fn compare_with(s: &Scenario, setup: Setup<Satellite, 4, 2>) -> Outcome {
     let solvers = setup.solvers(s, 1);
     let nlps: Vec<_> = solvers.iter().zip(&x0).map(|(sv, x)| sv.nlp(x)).collect();
     let cands = synced_candidates(&solvers, &x0);
-    let m_eq = nlps[0].m_eq();
     let mut oracle: Vec<OracleAgent<'_, Satellite, 4, 2>> = solvers
         .iter()
         .enumerate()
-        .map(|(i, sv)| OracleAgent {
-            id: sv.id(),
-            nlp: &nlps[i],
-            layout: sv.layout(),
-            w: cands[i].clone(),
-            lambda: vec![0.0; m_eq],
-            nu: vec![0.0; nlps[i].m_in()],
-            convexifier: Convexifier::default(),
-        })
+        .map(|(i, sv)| OracleAgent::start(sv.id(), &nlps[i], sv.layout(), cands[i].clone()))
         .collect();
     let statuses = centralized_sqp(&mut oracle, setup.settings.sqp_iterations, true);
     assert!(

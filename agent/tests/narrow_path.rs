@@ -1,7 +1,6 @@
 //! The narrow path's local problems: distributed ≡ centralized with the coupling
 //! constraints active, and the rows' multipliers in the Lagrangian.
 
-use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::kinds::{narrow_path, synced_candidates};
 use dyncoop_agent::oracle::{centralized_sqp, OracleAgent};
 use dyncoop_agent::team::Team;
@@ -44,15 +43,7 @@ fn compare(s: &Scenario) -> (f64, usize, u32) {
     let mut oracle: Vec<OracleAgent<'_, DoubleIntegrator, 4, 2>> = solvers
         .iter()
         .enumerate()
-        .map(|(i, sv)| OracleAgent {
-            id: sv.id(),
-            nlp: &nlps[i],
-            layout: sv.layout(),
-            w: cands[i].clone(),
-            lambda: vec![0.0; nlps[i].m_eq()],
-            nu: vec![0.0; nlps[i].m_in()],
-            convexifier: Convexifier::default(),
-        })
+        .map(|(i, sv)| OracleAgent::start(sv.id(), &nlps[i], sv.layout(), cands[i].clone()))
         .collect();
     let statuses = centralized_sqp(&mut oracle, setup.settings.sqp_iterations, false);
     assert!(statuses.iter().all(|s| s.usable()), "{statuses:?}");
