@@ -50,24 +50,37 @@ impl<'a, M: Dynamics<NX, NU>, const NX: usize, const NU: usize> OracleAgent<'a, 
 /// `lambda` and `nu`. Returns the QP status of each iteration.
 ///
 /// `allow_drop`: whether the agents' Hessian rule may drop the constraint curvature
-/// ([`crate::problem::MpcSpec::drop_curvature`]).
+/// ([`crate::problem::MpcSpec::drop_curvature`]). The stacked QPs go to Clarabel.
 pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     agents: &mut [OracleAgent<'_, M, NX, NU>],
     iterations: usize,
     allow_drop: bool,
 ) -> Vec<QpStatus> {
+    let mut qp = InequalityRows::new(ClarabelQp::default());
+    centralized_sqp_with(agents, iterations, allow_drop, &mut qp)
+}
+
+/// [`centralized_sqp`] with the stacked QPs solved by `qp` (which must take inequality
+/// rows). Problems whose QPs are nearly flat in some directions (the quadrotors' thrust)
+/// need an exact solver: Clarabel's answer there is accurate to ~1e-4 only.
+pub fn centralized_sqp_with<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
+    agents: &mut [OracleAgent<'_, M, NX, NU>],
+    iterations: usize,
+    allow_drop: bool,
+    qp: &mut dyn QpBackend,
+) -> Vec<QpStatus> {
     // Global index of every local index: own variables get their own range, copies map to
-    // the owner's output block.
+    // the owner's blocks.
     let mut offset = BTreeMap::new();
     let mut n = 0;
     for a in agents.iter() {
         offset.insert(a.id, n);
-        n += a.layout.yt() + a.layout.y_len();
+        n += a.layout.own_end();
     }
     let maps: Vec<Vec<usize>> = agents
         .iter()
         .map(|a| {
-            let own = a.layout.yt() + a.layout.y_len();
+            let own = a.layout.own_end();
             let mut m: Vec<usize> = (0..own).map(|i| offset[&a.id] + i).collect();
             for c in &a.layout.copies {
                 let owner = agents
@@ -125,15 +138,13 @@ pub fn centralized_sqp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                 l_in.push(row.lo - g);
                 u_in.push(row.hi - g);
             }
-            let own = a.layout.yt() + a.layout.y_len();
-            for i in 0..own {
+            for i in 0..a.layout.own_end() {
                 lb[map[i]] = a.nlp.lb[i] - a.w[i];
                 ub[map[i]] = a.nlp.ub[i] - a.w[i];
             }
         }
         a_eq.rows = b_eq.len();
         a_in.rows = l_in.len();
-        let mut qp = InequalityRows::new(ClarabelQp::default());
         let data = QpData {
             p_upper: p,
             q,

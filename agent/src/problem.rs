@@ -15,10 +15,16 @@
 //! Quantities that grow by a fixed amount per period (the satellites' angle θ, by 2π) carry
 //! that amount, `period_offset`, in periodicity, terminal equality, stage cost and shifts.
 
-use crate::nlp::{CostPart, DynBlock, IneqRow, LinRow, Nlp, ObjectiveTerm, Quadratic, StateSource};
+use crate::nlp::{
+    CostPart, DynBlock, IneqRow, LinRow, Nlp, ObjectiveTerm, Quadratic, RowFn, SmoothTerm,
+    StateSource,
+};
+use crate::terminal::TerminalSet;
 use dyncoop_dynamics::{Dynamics, Sampled};
 use dyncoop_protocol::AgentId;
 use nalgebra::SVector;
+use num_dual::HyperDual64;
+use std::sync::Arc;
 
 /// Everything that defines the local problems of a scenario, in internal units.
 #[derive(Debug, Clone)]
@@ -60,6 +66,20 @@ pub struct MpcSpec<const NX: usize, const NU: usize> {
     /// Whether the authors' Hessian rule applies: drop the constraint curvature when
     /// `λ_min(∇²L) < −1` (satellites, quadrotors; not the double integrator).
     pub drop_curvature: bool,
+    /// How the prediction ends on the reference.
+    pub terminal: TerminalKind,
+    /// The input the t = 0 warm start holds (zero, or the quadrotors' hover thrust).
+    pub u_rest: [f64; NU],
+}
+
+/// The terminal ingredients of the local problems.
+#[derive(Debug, Clone)]
+pub enum TerminalKind {
+    /// `x(N) = x_T(N mod T)` (satellites, narrow path).
+    Equality,
+    /// Terminal cost `V_f(x(N), x_T(N mod T))` and set `V_f ≤ α` (quadrotors); the warm
+    /// start appends the terminal controller.
+    Set(Arc<TerminalSet>),
 }
 
 impl<const NX: usize, const NU: usize> MpcSpec<NX, NU> {
@@ -88,6 +108,8 @@ pub struct Layout {
     pub nu: usize,
     /// Outputs per step.
     pub p: usize,
+    /// The task's own decision variables (after the output block).
+    pub params: usize,
     /// The neighbours' copied blocks, ascending by neighbour.
     pub copies: Vec<CopyBlock>,
     /// Total number of variables.
@@ -101,6 +123,8 @@ pub enum BlockKind {
     Output,
     /// The predicted states `x(1..N)`.
     States,
+    /// The task's own decision variables (the quadrotors' radius and centre).
+    Params,
 }
 
 /// One neighbour's blocks as this agent holds them: `kinds` (in [`BlockKind`] order) one
@@ -124,18 +148,20 @@ impl Layout {
         nx: usize,
         nu: usize,
         p: usize,
+        params: usize,
         neighbours: &[(AgentId, Vec<BlockKind>)],
     ) -> Self {
         let mut nb = neighbours.to_vec();
         nb.sort_by_key(|(j, _)| *j);
         nb.dedup_by_key(|(j, _)| *j);
-        let own_end = horizon * (nu + nx) + period * (nu + nx + p);
+        let own_end = horizon * (nu + nx) + period * (nu + nx + p) + params;
         let mut layout = Self {
             horizon,
             period,
             nx,
             nu,
             p,
+            params,
             n: own_end,
             copies: Vec::with_capacity(nb.len()),
         };
@@ -158,6 +184,7 @@ impl Layout {
         match kind {
             BlockKind::Output => self.y_len(),
             BlockKind::States => self.horizon * self.nx,
+            BlockKind::Params => self.params,
         }
     }
 
@@ -166,7 +193,18 @@ impl Layout {
         match kind {
             BlockKind::Output => self.yt()..self.yt() + self.y_len(),
             BlockKind::States => self.x(1)..self.x(1) + self.horizon * self.nx,
+            BlockKind::Params => self.params_at()..self.own_end(),
         }
+    }
+
+    /// First index of the task's own decision variables.
+    pub fn params_at(&self) -> usize {
+        self.yt() + self.y_len()
+    }
+
+    /// End of the agent's own variables (the copies follow).
+    pub fn own_end(&self) -> usize {
+        self.params_at() + self.params
     }
 
     /// The copy of neighbour `j`'s blocks.
@@ -237,8 +275,17 @@ impl Layout {
 /// outputs and the copies, and the constraints that are not common MPC structure
 /// (reference constraints, obstacles, coupling constraints with the neighbours' copies).
 pub trait CooperationObjective: Send + Sync {
-    /// The objective as a term over agent `me`'s variables laid out by `layout`.
-    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm>;
+    /// The objective at step `t` as a term over agent `me`'s variables laid out by `layout`.
+    fn term(&self, me: AgentId, layout: &Layout, t: u32) -> Box<dyn ObjectiveTerm>;
+    /// Bounds of the task's own decision variables (none by default), laid out after the
+    /// output block.
+    fn parameter_bounds(&self) -> Vec<(f64, f64)> {
+        Vec::new()
+    }
+    /// Their warm start at t = 0, from the agent's initial output `y0`.
+    fn initial_parameters(&self, _me: AgentId, _y0: &[f64]) -> Vec<f64> {
+        Vec::new()
+    }
     /// Smooth inequality rows of agent `me`'s problem.
     fn constraints(&self, _me: AgentId, _layout: &Layout) -> Vec<IneqRow> {
         Vec::new()
@@ -251,26 +298,38 @@ pub trait CooperationObjective: Send + Sync {
     }
 }
 
-/// Build agent `me`'s NLP at a time step.
-///
-/// `x0` is the measured state (internal units). `y_pr` is the previous cooperation output
-/// shifted by one step; `None` omits the change penalty (t = 0 and the first step after a
-/// topology change, as the paper prescribes).
+/// Which agent's problem at which step: what varies between the NLPs of one layout.
+pub struct Instance<'a, const NX: usize> {
+    /// The agent.
+    pub me: AgentId,
+    /// The time step (time-varying tasks need it).
+    pub t: u32,
+    /// The measured state (internal units).
+    pub x0: &'a SVector<f64, NX>,
+    /// The previous cooperation output shifted by one step; `None` omits the change
+    /// penalty (t = 0 and the first step after a topology change, as the paper prescribes).
+    pub y_pr: Option<&'a [f64]>,
+}
+
+/// Build agent `at.me`'s NLP at time step `at.t`.
 pub fn build_nlp<M, const NX: usize, const NU: usize>(
     model: Sampled<M, NX, NU>,
     spec: &MpcSpec<NX, NU>,
     layout: &Layout,
-    me: AgentId,
-    x0: &SVector<f64, NX>,
-    y_pr: Option<&[f64]>,
+    at: Instance<'_, NX>,
     coop: &dyn CooperationObjective,
 ) -> Nlp<M, NX, NU>
 where
     M: Dynamics<NX, NU>,
 {
+    let Instance { me, t, x0, y_pr } = at;
     let (n, nn, tt) = (layout.n, spec.horizon, spec.period);
     let mut lb = vec![f64::NEG_INFINITY; n];
     let mut ub = vec![f64::INFINITY; n];
+    for (k, (lo, hi)) in coop.parameter_bounds().into_iter().enumerate() {
+        lb[layout.params_at() + k] = lo;
+        ub[layout.params_at() + k] = hi;
+    }
     for k in 0..nn {
         for a in 0..NU {
             lb[layout.u(k) + a] = spec.u_lb[a];
@@ -340,11 +399,13 @@ where
     }
     // Terminal equality x(N) = x_T(N mod T) + ⌊N/T⌋·offset.
     let wrap_n = spec.wrap(nn);
-    for a in 0..NX {
-        lin_rows.push(LinRow {
-            coeffs: vec![(layout.x(nn) + a, 1.0), (layout.xt(nn % tt) + a, -1.0)],
-            rhs: wrap_n[a],
-        });
+    if let TerminalKind::Equality = spec.terminal {
+        for a in 0..NX {
+            lin_rows.push(LinRow {
+                coeffs: vec![(layout.x(nn) + a, 1.0), (layout.xt(nn % tt) + a, -1.0)],
+                rhs: wrap_n[a],
+            });
+        }
     }
 
     // Tracking: Σ_k ‖x(k) − x_T(k mod T) − wrap(k)‖²_Q + ‖u(k) − u_T(k mod T)‖²_R.
@@ -378,7 +439,14 @@ where
         }
     }
     let mut terms: Vec<Box<dyn ObjectiveTerm>> = vec![Box::new(tracking)];
-    terms.push(coop.term(me, layout));
+    if let Some((vars, f)) = terminal_function(spec, layout) {
+        terms.push(Box::new(SmoothTerm {
+            part: CostPart::Tracking,
+            vars,
+            f,
+        }));
+    }
+    terms.push(coop.term(me, layout, t));
     if let Some(y_pr) = y_pr {
         assert_eq!(y_pr.len(), layout.y_len(), "y_pr has the wrong length");
         let mut change = Quadratic::new(CostPart::Change, n);
@@ -392,30 +460,90 @@ where
         model,
         dyn_blocks,
         lin_rows,
-        ineq_rows: coop.constraints(me, layout),
+        ineq_rows: inequality_rows(spec, coop, me, layout),
         lb,
         ub,
         terms,
     }
 }
 
-/// The standard warm start at t = 0: zero input, coasting from the measurement; the
-/// reference is the first period of that coasting trajectory (the authors' choice).
-/// Copies are left at zero; the neighbours' plans overwrite them.
+/// The rows of the NLP's equality constraints: dynamics of prediction and reference,
+/// output map and, with a terminal equality, its rows.
+pub fn equality_count<const NX: usize, const NU: usize>(spec: &MpcSpec<NX, NU>) -> usize {
+    let terminal = match spec.terminal {
+        TerminalKind::Equality => NX,
+        TerminalKind::Set(_) => 0,
+    };
+    NX * (spec.horizon + spec.period) + spec.period * spec.p() + terminal
+}
+
+/// The NLP's inequality rows: the task's, then the terminal set's.
+pub fn inequality_rows<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    coop: &dyn CooperationObjective,
+    me: AgentId,
+    layout: &Layout,
+) -> Vec<IneqRow> {
+    let mut rows = coop.constraints(me, layout);
+    if let (Some((vars, f)), TerminalKind::Set(ts)) =
+        (terminal_function(spec, layout), &spec.terminal)
+    {
+        rows.push(IneqRow {
+            vars,
+            f,
+            lo: f64::NEG_INFINITY,
+            hi: ts.design.alpha,
+        });
+    }
+    rows
+}
+
+/// `V_f(x(N) − wrap, x_T(N mod T))` over `x(N)` and `x_T(N mod T)`, with a terminal set.
+fn terminal_function<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+) -> Option<(Vec<usize>, RowFn)> {
+    let TerminalKind::Set(ts) = &spec.terminal else {
+        return None;
+    };
+    let (nn, tt) = (spec.horizon, spec.period);
+    let wrap = spec.wrap(nn);
+    let vars = (0..NX)
+        .map(|a| layout.x(nn) + a)
+        .chain((0..NX).map(|a| layout.xt(nn % tt) + a))
+        .collect();
+    let ts = ts.clone();
+    let f: RowFn = Arc::new(move |v: &[HyperDual64]| {
+        let dx: Vec<HyperDual64> = (0..NX).map(|a| v[a] - v[NX + a] - wrap[a]).collect();
+        ts.cost(&dx, &v[NX..])
+    });
+    Some((vars, f))
+}
+
+/// The standard warm start at t = 0: the resting input `u_rest` (zero, or hover), coasting
+/// from the measurement; the reference is the first period of that trajectory (the
+/// authors' choice); the task's own variables start at `params`. Copies are left at zero;
+/// the neighbours' plans overwrite them.
 pub fn warm_start_initial<M, const NX: usize, const NU: usize>(
     model: &Sampled<M, NX, NU>,
     spec: &MpcSpec<NX, NU>,
     layout: &Layout,
     x0: &SVector<f64, NX>,
+    params: &[f64],
 ) -> Vec<f64>
 where
     M: Dynamics<NX, NU>,
 {
     let mut w = vec![0.0; layout.n];
-    let u0 = SVector::<f64, NU>::zeros();
+    let u0 = SVector::<f64, NU>::from(spec.u_rest);
+    put(&mut w, layout.params_at(), params);
     let mut x = *x0;
     for k in 0..spec.horizon.max(spec.period) {
+        if k < spec.horizon {
+            put(&mut w, layout.u(k), u0.as_slice());
+        }
         if k < spec.period {
+            put(&mut w, layout.ut(k), u0.as_slice());
             put(&mut w, layout.xt(k), x.as_slice());
             for (c, &o) in spec.outputs.iter().enumerate() {
                 w[layout.yt() + k * spec.p() + c] = x[o];
@@ -430,13 +558,18 @@ where
 }
 
 /// The shifted candidate for t > 0 from the previous local solution `prev`: inputs and
-/// states shifted by one step with the reference appended, and the periodic reference
-/// shifted cyclically (the block that wraps around gains `period_offset`).
-pub fn warm_start_shifted<const NX: usize, const NU: usize>(
+/// states shifted by one step with the reference appended (with a terminal set, the
+/// terminal controller's step from `x(N)`), and the periodic reference shifted cyclically
+/// (the block that wraps around gains `period_offset`).
+pub fn warm_start_shifted<M, const NX: usize, const NU: usize>(
+    model: &Sampled<M, NX, NU>,
     spec: &MpcSpec<NX, NU>,
     layout: &Layout,
     prev: &[f64],
-) -> Vec<f64> {
+) -> Vec<f64>
+where
+    M: Dynamics<NX, NU>,
+{
     let (nn, tt) = (spec.horizon, spec.period);
     let mut w = prev.to_vec();
     for k in 0..nn {
@@ -461,14 +594,104 @@ pub fn warm_start_shifted<const NX: usize, const NU: usize>(
         let s = layout.x(k + 1);
         w[layout.x(k)..layout.x(k) + NX].copy_from_slice(&prev[s..s + NX]);
     }
-    // The appended terminal state sits on the (shifted) reference, so the terminal
-    // equality x(N) = x_T(N mod T) + ⌊N/T⌋·offset holds for the candidate.
     let wrap = spec.wrap(nn);
-    for a in 0..NX {
-        w[layout.x(nn) + a] = w[layout.xt(nn % tt) + a] + wrap[a];
+    match &spec.terminal {
+        // The appended terminal state sits on the (shifted) reference, so the terminal
+        // equality x(N) = x_T(N mod T) + ⌊N/T⌋·offset holds for the candidate.
+        TerminalKind::Equality => {
+            for a in 0..NX {
+                w[layout.x(nn) + a] = w[layout.xt(nn % tt) + a] + wrap[a];
+            }
+        }
+        // The terminal controller keeps the candidate in the terminal set (the design's
+        // decrease condition), so the candidate stays feasible.
+        TerminalKind::Set(ts) => {
+            let (x, xr, ur) = terminal_point(spec, layout, prev);
+            let u = ts.control(&x, &xr, &ur);
+            let next = model.step(
+                &SVector::from_column_slice(&x),
+                &SVector::from_column_slice(&u),
+            );
+            put(&mut w, layout.u(nn - 1), &u);
+            put(&mut w, layout.x(nn), next.as_slice());
+        }
     }
     let own_y = shift_output(spec, &prev[layout.yt()..layout.yt() + layout.y_len()]);
     w[layout.yt()..layout.yt() + layout.y_len()].copy_from_slice(&own_y);
+    w
+}
+
+/// `x(N)`, and the reference it is compared with, `x_T(N mod T) + wrap` and `u_T(N mod T)`,
+/// in a solution `w`.
+fn terminal_point<const NX: usize, const NU: usize>(
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    w: &[f64],
+) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (nn, tt) = (spec.horizon, spec.period);
+    let wrap = spec.wrap(nn);
+    let x = w[layout.x(nn)..layout.x(nn) + NX].to_vec();
+    let xr = (0..NX)
+        .map(|a| w[layout.xt(nn % tt) + a] + wrap[a])
+        .collect();
+    let ur = w[layout.ut(nn % tt)..layout.ut(nn % tt) + NU].to_vec();
+    (x, xr, ur)
+}
+
+/// The warm start after a task switch from the previous solution `prev` (laid out by
+/// `old` for `old_spec`), as the authors build it: inputs and states shifted by one step
+/// and extended to the new horizon by the terminal controller (the reference's input with
+/// a terminal equality) along the old reference from `τ₀ = N_old mod T_old` on; the new
+/// reference is the old one from `τ₀` on, cyclically, for the new period. The task's own
+/// variables start at `params`; copies at zero (the plans overwrite them).
+#[allow(clippy::too_many_arguments)]
+pub fn warm_start_switched<M, const NX: usize, const NU: usize>(
+    model: &Sampled<M, NX, NU>,
+    old_spec: &MpcSpec<NX, NU>,
+    old: &Layout,
+    spec: &MpcSpec<NX, NU>,
+    layout: &Layout,
+    prev: &[f64],
+    params: &[f64],
+) -> Vec<f64>
+where
+    M: Dynamics<NX, NU>,
+{
+    let mut w = vec![0.0; layout.n];
+    let (n_old, t_old) = (old_spec.horizon, old_spec.period);
+    let tau0 = n_old % t_old;
+    for tau in 0..spec.period {
+        let src = (tau0 + tau) % t_old;
+        put(&mut w, layout.ut(tau), &prev[old.ut(src)..old.ut(src) + NU]);
+        put(&mut w, layout.xt(tau), &prev[old.xt(src)..old.xt(src) + NX]);
+        let y = old.yt() + src * old.p;
+        put(&mut w, layout.yt() + tau * layout.p, &prev[y..y + old.p]);
+    }
+    let mut us: Vec<Vec<f64>> = (1..n_old)
+        .map(|k| prev[old.u(k)..old.u(k) + NU].to_vec())
+        .collect();
+    let mut xs: Vec<Vec<f64>> = (2..=n_old)
+        .map(|k| prev[old.x(k)..old.x(k) + NX].to_vec())
+        .collect();
+    let mut x = SVector::<f64, NX>::from_column_slice(&prev[old.x(n_old)..old.x(n_old) + NX]);
+    let mut tau = tau0;
+    while us.len() < spec.horizon {
+        let xr = &prev[old.xt(tau)..old.xt(tau) + NX];
+        let ur = &prev[old.ut(tau)..old.ut(tau) + NU];
+        let u = match &spec.terminal {
+            TerminalKind::Set(ts) => ts.control(x.as_slice(), xr, ur),
+            TerminalKind::Equality => ur.to_vec(),
+        };
+        x = model.step(&x, &SVector::from_column_slice(&u));
+        us.push(u);
+        xs.push(x.as_slice().to_vec());
+        tau = (tau + 1) % t_old;
+    }
+    for k in 0..spec.horizon {
+        put(&mut w, layout.u(k), &us[k]);
+        put(&mut w, layout.x(k + 1), &xs[k]);
+    }
+    put(&mut w, layout.params_at(), params);
     w
 }
 

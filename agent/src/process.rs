@@ -40,9 +40,20 @@ pub struct IpcTransport {
 
 /// Whether `c` must interrupt the solve of step `in_progress`.
 fn interrupts(c: &Control, in_progress: Option<u32>) -> bool {
+    match from_step(c) {
+        None => true,
+        Some(from) => in_progress.is_none_or(|s| from <= s),
+    }
+}
+
+/// The first step a new epoch (a topology or a task switch) is in force; `None` for
+/// a shutdown.
+fn from_step(c: &Control) -> Option<u32> {
     match c {
-        Control::Shutdown => true,
-        Control::Topology { from_step, .. } => in_progress.is_none_or(|s| *from_step <= s),
+        Control::Shutdown => None,
+        Control::Topology { from_step, .. } | Control::SwitchTask { from_step, .. } => {
+            Some(*from_step)
+        }
     }
 }
 
@@ -246,6 +257,9 @@ pub enum AgentProcessError {
     /// The agent is not in the scenario.
     #[error("agent {0} is not in the scenario")]
     UnknownAgent(AgentId),
+    /// A task switch names a phase the scenario's task does not have.
+    #[error("a task switch to phase {0}, which the task does not have")]
+    UnknownPhase(u32),
 }
 
 /// Run agent `id` of the run whose resolved scenario is `scenario`, until removed or shut down.
@@ -303,13 +317,14 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         if let Some(c) = tr.controls.pop_front() {
             match &c {
                 Control::Shutdown => return Ok(()),
-                Control::Topology { from_step, .. } => {
-                    if !started {
-                        // Epoch 0 from the launcher: everyone is connected, go.
-                        started = true;
-                    } else if current.as_ref().is_some_and(|(s, _, _)| from_step > s) {
+                Control::Topology { .. } if !started => {
+                    // Epoch 0 from the launcher: everyone is connected, go.
+                    started = true;
+                }
+                Control::Topology { from_step, .. } | Control::SwitchTask { from_step, .. } => {
+                    if current.as_ref().is_some_and(|(s, _, _)| from_step > s) {
                         deferred.push(c);
-                    } else if !adopt(&mut solver, &mut tr, c, &mut current, &hello)? {
+                    } else if !adopt(setup, &mut solver, &mut tr, c, &mut current, &hello)? {
                         return Ok(());
                     }
                 }
@@ -318,19 +333,12 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         }
         if let Some((h, m)) = tr.measurements.pop_front() {
             // Topologies announced for this step take effect before it is solved.
-            let due: Vec<Control> = deferred
-                .iter()
-                .filter(
-                    |c| matches!(c, Control::Topology { from_step, .. } if *from_step <= h.step),
-                )
-                .cloned()
-                .collect();
-            deferred.retain(
-                |c| !matches!(c, Control::Topology { from_step, .. } if *from_step <= h.step),
-            );
+            let is_due = |c: &Control| from_step(c).is_some_and(|f| f <= h.step);
+            let due: Vec<Control> = deferred.iter().filter(|c| is_due(c)).cloned().collect();
+            deferred.retain(|c| !is_due(c));
             current = None;
             for c in due {
-                if !adopt(&mut solver, &mut tr, c, &mut current, &hello)? {
+                if !adopt(setup, &mut solver, &mut tr, c, &mut current, &hello)? {
                     return Ok(());
                 }
             }
@@ -369,14 +377,34 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     }
 }
 
-/// Adopt a topology now; re-solves the step under way. Returns false if this agent was removed.
+/// Adopt a topology or a task switch now; re-solves the step under way. Returns false if
+/// this agent was removed.
 fn adopt<M: Model<NX, NU>, const NX: usize, const NU: usize>(
+    setup: &Setup<M, NX, NU>,
     solver: &mut AgentSolver<M, NX, NU>,
     tr: &mut IpcTransport,
     c: Control,
     current: &mut Option<(u32, SVector<f64, NX>, SolverState)>,
     hello: &impl Fn(u32, u32, Payload) -> Message,
 ) -> Result<bool, AgentProcessError> {
+    if let Control::SwitchTask { epoch, phase, .. } = c {
+        if epoch <= solver.epoch() {
+            return Ok(true);
+        }
+        if let Some((_, _, state)) = current.as_ref() {
+            solver.restore(state.clone());
+        }
+        if !setup.switch(solver, epoch, phase) {
+            return Err(AgentProcessError::UnknownPhase(phase));
+        }
+        tr.set_topology(epoch, &solver.layout().neighbours());
+        tracing::info!(agent = solver.id(), epoch, phase, "switched task");
+        if let Some((step, x, _)) = current.clone() {
+            *current = Some((step, x, solver.snapshot()));
+            solve(solver, tr, step, &x, current, hello)?;
+        }
+        return Ok(true);
+    }
     let Control::Topology {
         epoch,
         neighbours,

@@ -13,8 +13,9 @@ use crate::active_set::ActiveSetWithFallback;
 use crate::convexify::{Convexifier, ConvexifyInfo};
 use crate::nlp::Nlp;
 use crate::problem::{
-    build_nlp, shift_output, shift_status, warm_start_initial, warm_start_shifted, BlockKind,
-    CooperationObjective, Layout, MpcSpec,
+    build_nlp, equality_count, inequality_rows, shift_output, shift_status, warm_start_initial,
+    warm_start_shifted, warm_start_switched, BlockKind, CooperationObjective, Instance, Layout,
+    MpcSpec,
 };
 use crate::qp::{ClarabelQp, InequalityRows, QpBackend, QpData};
 use crate::transport::{Transport, TransportError};
@@ -70,6 +71,8 @@ pub struct StepReport {
     pub linearize_time: f64,
     /// Time spent waiting for neighbours' messages (transport plus their compute), s.
     pub wait_time: f64,
+    /// The task's own decision variables at the solution.
+    pub task_parameters: Vec<f64>,
 }
 
 /// What a step changes in an [`AgentSolver`] (see [`AgentSolver::snapshot`]).
@@ -82,6 +85,7 @@ pub struct SolverState {
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
     active_set: Option<Vec<i8>>,
+    next_candidate: Option<Vec<f64>>,
 }
 
 impl StepReport {
@@ -98,6 +102,7 @@ impl StepReport {
             wait_time: self.wait_time,
             qp_time: self.qp_time,
             linearize_time: self.linearize_time,
+            task_parameters: self.task_parameters.clone(),
         }
     }
 }
@@ -112,9 +117,14 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     settings: SolverSettings,
     layout: Layout,
     epoch: u32,
+    /// Every live agent's neighbours.
+    topology: Vec<(AgentId, Vec<AgentId>)>,
     /// Holder sets of every owner's blocks, per kind, in the current topology (owner
     /// included).
     holders: Holders,
+    /// The candidate of the coming step when it is not the shifted solution (after a task
+    /// switch).
+    next_candidate: Option<Vec<f64>>,
     prev: Option<Vec<f64>>,
     /// Multipliers of the equality rows (the local QP's last).
     lambda: Vec<f64>,
@@ -144,8 +154,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let layout = layout_for(coop.as_ref(), id, &spec, topology);
         let holders = holders_of(coop.as_ref(), topology);
         let n = layout.n;
-        let m_eq = NX * (spec.horizon + spec.period) + spec.period * spec.p() + NX;
-        let m_in = coop.constraints(id, &layout).len();
+        let m_eq = equality_count(&spec);
+        let m_in = inequality_rows(&spec, coop.as_ref(), id, &layout).len();
         Self {
             id,
             run,
@@ -155,7 +165,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             settings,
             layout,
             epoch: 0,
+            topology: topology.to_vec(),
             holders,
+            next_candidate: None,
             prev: None,
             lambda: vec![0.0; m_eq],
             nu: vec![0.0; m_in],
@@ -182,6 +194,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             y_pr: self.y_pr.clone(),
             omit_change_once: self.omit_change_once,
             active_set: self.qp.active_set(),
+            next_candidate: self.next_candidate.clone(),
         }
     }
 
@@ -194,6 +207,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.y_pr = s.y_pr;
         self.omit_change_once = s.omit_change_once;
         self.qp.set_active_set(s.active_set.unwrap_or_default());
+        self.next_candidate = s.next_candidate;
     }
 
     /// An input in internal units as SI.
@@ -236,14 +250,19 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     pub fn set_topology(&mut self, epoch: u32, topology: &[(AgentId, Vec<AgentId>)]) {
         let new_holders = holders_of(self.coop.as_ref(), topology);
         let layout = layout_for(self.coop.as_ref(), self.id, &self.spec, topology);
-        // The agent's own variables (everything up to the end of its output block) keep
-        // their place; only the neighbour copies after them are re-laid out.
-        let own_end = self.layout.yt() + layout.y_len();
+        // The agent's own variables keep their place; only the neighbour copies after
+        // them are re-laid out.
+        let own_end = self.layout.own_end();
         let mut gamma = vec![0.0; layout.n];
         let mut prev = self.prev.as_ref().map(|_| vec![0.0; layout.n]);
         gamma[..own_end].copy_from_slice(&self.gamma[..own_end]);
         if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
             p[..own_end].copy_from_slice(&old[..own_end]);
+        }
+        // A switched candidate keeps its own part; the plans refill the copies.
+        if let Some(c) = self.next_candidate.as_mut() {
+            c.resize(own_end, 0.0);
+            c.resize(layout.n, 0.0);
         }
         let same = |owner: AgentId, k: BlockKind| {
             let kind_of = |h: &Holders| h.get(&owner).and_then(|m| m.get(&k)).cloned();
@@ -278,7 +297,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         }
         // Coupling rows come and go with the neighbours: their multipliers start again.
         let old_len = self.layout.n + self.nu.len();
-        self.nu = vec![0.0; self.coop.constraints(self.id, &layout).len()];
+        self.nu =
+            vec![0.0; inequality_rows(&self.spec, self.coop.as_ref(), self.id, &layout).len()];
         // The working set follows the same re-layout: the own variables keep their
         // statuses, copies and inequality rows (whose set changed) start free.
         if let Some(old) = self.qp.active_set().filter(|a| a.len() == old_len) {
@@ -290,8 +310,65 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.gamma = gamma;
         self.prev = prev;
         self.holders = new_holders;
+        self.topology = topology.to_vec();
         self.epoch = epoch;
         self.omit_change_once = true;
+    }
+
+    /// Switch to another task (a phase of the scenario's task) from the next step on, in
+    /// epoch `epoch`, keeping the topology.
+    ///
+    /// The variables change, so every multiplier and the working set start again (the
+    /// authors drop them too). The next candidate is the old solution shifted and
+    /// extended by the terminal controller ([`warm_start_switched`]). The change penalty
+    /// stays: its target is the old shifted output, cut to the new period.
+    pub fn switch_task(
+        &mut self,
+        epoch: u32,
+        spec: MpcSpec<NX, NU>,
+        coop: Arc<dyn CooperationObjective>,
+        settings: SolverSettings,
+    ) {
+        let layout = layout_for(coop.as_ref(), self.id, &spec, &self.topology);
+        let params: Vec<f64> = match (coop.parameter_bounds().len(), self.layout.params) {
+            (0, _) => Vec::new(),
+            (k, old) if k == old => {
+                let own = self
+                    .prev
+                    .as_ref()
+                    .map(|p| p[self.layout.own_range(BlockKind::Params)].to_vec());
+                own.unwrap_or_else(|| vec![0.0; k])
+            }
+            (k, _) => vec![0.0; k],
+        };
+        let candidate = self.prev.as_ref().map(|prev| {
+            warm_start_switched(
+                &self.model,
+                &self.spec,
+                &self.layout,
+                &spec,
+                &layout,
+                prev,
+                &params,
+            )
+        });
+        let y_len = layout.y_len();
+        self.y_pr = self.y_pr.take().filter(|y| y.len() >= y_len).map(|mut y| {
+            y.truncate(y_len);
+            y
+        });
+        self.lambda = vec![0.0; equality_count(&spec)];
+        self.nu = vec![0.0; inequality_rows(&spec, coop.as_ref(), self.id, &layout).len()];
+        self.gamma = vec![0.0; layout.n];
+        self.holders = holders_of(coop.as_ref(), &self.topology);
+        self.prev = candidate.clone();
+        self.next_candidate = candidate;
+        self.qp.set_active_set(Vec::new());
+        self.layout = layout;
+        self.spec = spec;
+        self.coop = coop;
+        self.settings = settings;
+        self.epoch = epoch;
     }
 
     fn header(&self, step: u32, outer: usize, inner: usize) -> Header {
@@ -318,27 +395,37 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         }
     }
 
-    /// The NLP this agent would solve at step `t` for measurement `x0`, with the given
-    /// candidate (its copies already synchronized). Exposed for the centralized oracle.
-    pub fn nlp(&self, x0: &SVector<f64, NX>) -> Nlp<M, NX, NU> {
+    /// The NLP this agent would solve at step `t` for measurement `x0`. Exposed for the
+    /// centralized oracle.
+    pub fn nlp(&self, t: u32, x0: &SVector<f64, NX>) -> Nlp<M, NX, NU> {
         let omit = self.omit_change_once || self.prev.is_none();
         let y_pr = if omit { None } else { self.y_pr.as_deref() };
         build_nlp(
             self.model.clone(),
             &self.spec,
             &self.layout,
-            self.id,
-            x0,
-            y_pr,
+            Instance {
+                me: self.id,
+                t,
+                x0,
+                y_pr,
+            },
             self.coop.as_ref(),
         )
     }
 
     /// The candidate (warm start) for the coming step, before plans are exchanged.
     pub fn candidate(&self, x0: &SVector<f64, NX>) -> Vec<f64> {
+        if let Some(c) = &self.next_candidate {
+            return c.clone();
+        }
         match &self.prev {
-            Some(p) => warm_start_shifted(&self.spec, &self.layout, p),
-            None => warm_start_initial(&self.model, &self.spec, &self.layout, x0),
+            Some(p) => warm_start_shifted(&self.model, &self.spec, &self.layout, p),
+            None => {
+                let y0: Vec<f64> = self.spec.outputs.iter().map(|&o| x0[o]).collect();
+                let params = self.coop.initial_parameters(self.id, &y0);
+                warm_start_initial(&self.model, &self.spec, &self.layout, x0, &params)
+            }
         }
     }
 
@@ -356,7 +443,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let mut wait = 0.0;
         self.exchange_plans(t, &lay, &mut w, tr, &mut wait)?;
         self.shift_working_set(&lay);
-        let nlp = self.nlp(x0);
+        let nlp = self.nlp(t, x0);
         let candidate = w.clone();
         let mut w_local = w.clone();
         let mut report = StepReport {
@@ -375,6 +462,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             wait_time: 0.0,
             qp_time: 0.0,
             linearize_time: 0.0,
+            task_parameters: Vec::new(),
         };
         let rho = self.settings.rho;
         let plan = self.consensus_plan(&lay);
@@ -458,7 +546,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let (yt, ylen) = (lay.yt(), lay.y_len());
         self.y_pr = Some(shift_output(&self.spec, &w_local[yt..yt + ylen]));
         self.prev = Some(w_local.clone());
+        self.next_candidate = None;
         self.omit_change_once = false;
+        report.task_parameters = w_local[lay.own_range(BlockKind::Params)].to_vec();
         report.w = w_local;
         report.wall_time = started.elapsed().as_secs_f64();
         report.wait_time = wait;
@@ -479,6 +569,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             payload: Payload::Plan(Plan {
                 cooperation_output: w[lay.own_range(BlockKind::Output)].to_vec(),
                 predicted_states: w[lay.own_range(BlockKind::States)].to_vec(),
+                parameters: w[lay.own_range(BlockKind::Params)].to_vec(),
             }),
         };
         for j in lay.neighbours() {
@@ -495,6 +586,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 let src = match k {
                     BlockKind::Output => &p.cooperation_output,
                     BlockKind::States => &p.predicted_states,
+                    BlockKind::Params => &p.parameters,
                 };
                 check_len(j, "plan block", src.len(), r.len())?;
                 w[r].copy_from_slice(src);
@@ -746,7 +838,8 @@ fn layout_for<const NX: usize, const NU: usize>(
         .map(|j| (j, task.copied_blocks(me, j)))
         .collect();
     let (nn, tt, p) = (spec.horizon, spec.period, spec.p());
-    Layout::new(nn, tt, NX, NU, p, &neighbours)
+    let params = task.parameter_bounds().len();
+    Layout::new(nn, tt, NX, NU, p, params, &neighbours)
 }
 
 /// The copies' index ranges, in layout order.

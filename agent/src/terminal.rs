@@ -22,7 +22,92 @@
 //! every build needs (evaluating and checking a design) is here without it.
 
 use nalgebra::{DMatrix, DVector};
+use num_dual::{DualNum, HyperDual64};
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// The LPV parameters `θ(x_r)` of a reference state, in hyper-dual numbers so that the
+/// terminal cost, which depends on the reference through `P(θ(x_r))`, is differentiated
+/// exactly.
+pub type ThetaFn = Arc<dyn Fn(&[HyperDual64]) -> Vec<HyperDual64> + Send + Sync>;
+
+/// A designed terminal set and cost, ready for the local problems: `V_f(x, x_r) =
+/// (x − x_r)ᵀ P(θ(x_r)) (x − x_r) ≤ α` with the controller `κ = u_r + K(θ(x_r))(x − x_r)`.
+#[derive(Clone)]
+pub struct TerminalSet {
+    /// The design.
+    pub design: Terminal,
+    /// `θ` of a reference state.
+    pub theta: ThetaFn,
+}
+
+impl std::fmt::Debug for TerminalSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TerminalSet")
+            .field("alpha", &self.design.alpha)
+            .finish_non_exhaustive()
+    }
+}
+
+impl TerminalSet {
+    /// `V_f = dxᵀ X(θ(x_r))⁻¹ dx`, as `‖L⁻¹ dx‖²` with `X = LLᵀ` (Cholesky), so no inverse
+    /// is formed.
+    pub fn cost(&self, dx: &[HyperDual64], xr: &[HyperDual64]) -> HyperDual64 {
+        let n = self.design.nx;
+        let theta = (self.theta)(xr);
+        let mut x = vec![HyperDual64::from_re(0.0); n * n];
+        for (k, m) in self.design.x.iter().enumerate() {
+            for (e, v) in x.iter_mut().zip(m) {
+                *e += if k == 0 {
+                    HyperDual64::from_re(*v)
+                } else {
+                    theta[k - 1] * *v
+                };
+            }
+        }
+        // Column-major lower Cholesky factor in place, then forward substitution.
+        for j in 0..n {
+            let mut d = x[j + j * n];
+            for k in 0..j {
+                d -= x[j + k * n] * x[j + k * n];
+            }
+            let d = d.sqrt();
+            x[j + j * n] = d;
+            for i in j + 1..n {
+                let mut v = x[i + j * n];
+                for k in 0..j {
+                    v -= x[i + k * n] * x[j + k * n];
+                }
+                x[i + j * n] = v / d;
+            }
+        }
+        let mut w = dx.to_vec();
+        let mut v = HyperDual64::from_re(0.0);
+        for i in 0..n {
+            for k in 0..i {
+                let t = x[i + k * n] * w[k];
+                w[i] -= t;
+            }
+            w[i] /= x[i + i * n];
+            v += w[i] * w[i];
+        }
+        v
+    }
+
+    /// `θ(x_r)` in plain numbers.
+    pub fn theta_of(&self, xr: &[f64]) -> Vec<f64> {
+        let xr: Vec<HyperDual64> = xr.iter().map(|&v| HyperDual64::from_re(v)).collect();
+        (self.theta)(&xr).iter().map(|t| t.re).collect()
+    }
+
+    /// The terminal controller `κ(x) = u_r + K(θ(x_r))(x − x_r)`.
+    pub fn control(&self, x: &[f64], xr: &[f64], ur: &[f64]) -> Vec<f64> {
+        let k = self.design.k_of(&self.theta_of(xr));
+        let dx = DVector::from_iterator(x.len(), x.iter().zip(xr).map(|(a, b)| a - b));
+        let du = k * dx;
+        ur.iter().zip(du.iter()).map(|(u, d)| u + d).collect()
+    }
+}
 
 /// `A(θ) = A₀ + Σ_k θ_k A_k`, `B` constant.
 #[derive(Debug, Clone)]

@@ -53,7 +53,11 @@ fn compare_with(s: &Scenario, setup: Setup<Satellite, 4, 2>) -> Outcome {
 
     // Centralized: the same candidates with copies synchronized to the owners' outputs.
     let solvers = setup.solvers(s, 1);
-    let nlps: Vec<_> = solvers.iter().zip(&x0).map(|(sv, x)| sv.nlp(x)).collect();
+    let nlps: Vec<_> = solvers
+        .iter()
+        .zip(&x0)
+        .map(|(sv, x)| sv.nlp(0, x))
+        .collect();
     let cands = synced_candidates(&solvers, &x0);
     let mut oracle: Vec<OracleAgent<'_, Satellite, 4, 2>> = solvers
         .iter()
@@ -194,8 +198,8 @@ fn admm_with_active_set_backend_matches_centralized_works() {
 struct StatesBetweenOneAndTwo(satellites::Constellation);
 
 impl CooperationObjective for StatesBetweenOneAndTwo {
-    fn term(&self, me: u32, layout: &Layout) -> Box<dyn ObjectiveTerm> {
-        let mut terms = vec![self.0.term(me, layout)];
+    fn term(&self, me: u32, layout: &Layout, t: u32) -> Box<dyn ObjectiveTerm> {
+        let mut terms = vec![self.0.term(me, layout, t)];
         if me == 1 {
             let mut q = Quadratic::new(CostPart::Cooperation, layout.n);
             for k in 1..=layout.horizon {

@@ -38,7 +38,11 @@ fn compare(s: &Scenario) -> (f64, usize, u32) {
     let setup = narrow_path::setup(s);
     let x0 = setup.initial_states(s);
     let solvers = setup.solvers(s, 1);
-    let nlps: Vec<_> = solvers.iter().zip(&x0).map(|(sv, x)| sv.nlp(x)).collect();
+    let nlps: Vec<_> = solvers
+        .iter()
+        .zip(&x0)
+        .map(|(sv, x)| sv.nlp(0, x))
+        .collect();
     let cands = synced_candidates(&solvers, &x0);
     let mut oracle: Vec<OracleAgent<'_, DoubleIntegrator, 4, 2>> = solvers
         .iter()

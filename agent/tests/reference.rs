@@ -66,7 +66,7 @@ fn warm_start_cost_matches_reference_works() {
     let cands = synced_candidates(&solvers, &x0);
     let mut total = [0.0; 3];
     for (i, v) in solvers.iter().enumerate() {
-        let c = v.nlp(&x0[i]).cost_parts(&cands[i]);
+        let c = v.nlp(0, &x0[i]).cost_parts(&cands[i]);
         for k in 0..3 {
             total[k] += c[k];
         }

@@ -42,7 +42,7 @@ fn local_qp(c: &mut Criterion) {
     let (team, x0) = team(&s);
     let agent = &team.solvers[2];
     let x = x0[2];
-    let nlp = agent.nlp(&x);
+    let nlp = agent.nlp(0, &x);
     // Copies at the neighbours' candidate outputs, as after the plan exchange.
     let w = synced_candidates(&team.solvers, &x0).swap_remove(2);
     let lambda = vec![0.0; nlp.m_eq()];

@@ -195,6 +195,20 @@ fn closed_loop_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
             });
             tracing::info!(step = t, agents = ?gone, epoch, "agents removed");
         }
+        if let Some(phase) = s.phase_switch_at(t) {
+            epoch += 1;
+            for solver in &mut team.solvers {
+                let known = setup.switch(solver, epoch, phase);
+                debug_assert!(known, "validated: the task has phase {phase}");
+            }
+            summary.events.push(EventRecord {
+                step: t,
+                kind: "switch_task".into(),
+                agents: Vec::new(),
+                epoch,
+            });
+            tracing::info!(step = t, phase, epoch, "task switched");
+        }
         let states = plant.states().clone();
         let x0: Vec<SVector<f64, NX>> = team
             .ids()

@@ -167,6 +167,7 @@ fn run() -> anyhow::Result<()> {
         }
         Command::Check { scenario } => {
             let s = Scenario::load(&scenario)?;
+            dyncoop_agent::kinds::check(&s).map_err(|e| anyhow::anyhow!(e))?;
             print!("{}", s.to_toml());
         }
         Command::TerminalDesign { out } => terminal_design(&out)?,
@@ -204,6 +205,7 @@ fn terminal_design(_out: &std::path::Path) -> anyhow::Result<()> {
 fn load_with_backend(path: &std::path::Path, backend: Option<&str>) -> anyhow::Result<Scenario> {
     use dyncoop_protocol::scenario::QpBackendKind;
     let mut s = Scenario::load(path)?;
+    dyncoop_agent::kinds::check(&s).map_err(|e| anyhow::anyhow!(e))?;
     match backend {
         Some("active-set") => s.mpc.qp_backend = QpBackendKind::ActiveSet,
         Some("clarabel") => s.mpc.qp_backend = QpBackendKind::Clarabel,

@@ -104,6 +104,27 @@ impl Launch {
         )?;
         Ok(self.epoch)
     }
+
+    /// Announce a task switch to `phase` from `from_step` on: a new epoch, same agents.
+    fn announce_switch(&mut self, s: &Scenario, from_step: u32, phase: u32) -> anyhow::Result<u32> {
+        self.epoch += 1;
+        tracing::info!(
+            epoch = self.epoch,
+            from_step,
+            phase,
+            "announcing a task switch"
+        );
+        self.broadcast(
+            from_step,
+            Control::SwitchTask {
+                epoch: self.epoch,
+                from_step,
+                phase,
+            },
+            &s.agent_ids(),
+        )?;
+        Ok(self.epoch)
+    }
 }
 
 /// Run `s` as processes. Returns the summary and the run folder.
@@ -501,6 +522,16 @@ impl Supervisor<'_, '_> {
         for ev in &s.events {
             let due = ev.step <= self.latest + 1 && ev.step < self.ctx.steps;
             if !due || !self.announced.insert(ev.step) {
+                continue;
+            }
+            if let Some(phase) = s.phase_switch_at(ev.step) {
+                let epoch = self.l.announce_switch(s, ev.step, phase)?;
+                self.summary.events.push(EventRecord {
+                    step: ev.step,
+                    kind: "switch_task".into(),
+                    agents: Vec::new(),
+                    epoch,
+                });
                 continue;
             }
             let gone: Vec<AgentId> = ev

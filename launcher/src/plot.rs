@@ -6,7 +6,7 @@
 //! the run's resolved scenario.
 
 use anyhow::Context;
-use dyncoop_protocol::scenario::{NarrowPathSpec, TaskSpec};
+use dyncoop_protocol::scenario::{NarrowPathSpec, QuadrotorSpec, TaskSpec};
 use dyncoop_protocol::Scenario;
 use plotters::prelude::*;
 use std::collections::BTreeMap;
@@ -283,11 +283,26 @@ pub fn narrow_path_figures(
         + 0.1;
     paths.view = Some((-x_max, x_max, -y_max, y_max));
 
-    // Smallest distance between any two agents at each step.
-    let mut at: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut df = distance_figure(t, &[xi, yi], np.collision_distance, summary);
+    // Log scale: the approach from tens of metres and the contact at 0.5 m both show.
+    df.log_y = true;
+    Ok(vec![paths, df, cost_figure(summary)])
+}
+
+/// The smallest distance between any two agents' positions (columns `cols`) per step,
+/// with the collision distance marked.
+fn distance_figure(
+    t: &Trajectories,
+    cols: &[usize],
+    collision: f64,
+    summary: &serde_json::Value,
+) -> Figure {
+    let mut at: BTreeMap<u32, Vec<Vec<f64>>> = BTreeMap::new();
     for rows in t.by_agent.values() {
         for (s, v) in rows {
-            at.entry(*s).or_default().push((v[xi], v[yi]));
+            at.entry(*s)
+                .or_default()
+                .push(cols.iter().map(|&c| v[c]).collect());
         }
     }
     let dist: Vec<(f64, f64)> = at
@@ -297,7 +312,8 @@ pub fn narrow_path_figures(
             let mut d = f64::INFINITY;
             for i in 0..p.len() {
                 for j in i + 1..p.len() {
-                    d = d.min((p[i].0 - p[j].0).hypot(p[i].1 - p[j].1));
+                    let d2: f64 = p[i].iter().zip(&p[j]).map(|(a, b)| (a - b).powi(2)).sum();
+                    d = d.min(d2.sqrt());
                 }
             }
             (*s as f64, d)
@@ -309,11 +325,104 @@ pub fn narrow_path_figures(
         "min ‖pi − pj‖ (m)".into(),
     );
     df.series = vec![("closest pair".into(), dist)];
-    df.reference = Some((np.collision_distance, "collision distance".into()));
+    df.reference = Some((collision, "collision distance".into()));
     df.events = events_of(summary);
-    // Log scale: the approach from tens of metres and the contact at 0.5 m both show.
-    df.log_y = true;
-    Ok(vec![paths, df, cost_figure(summary)])
+    df
+}
+
+/// The quadrotor figures: each position component over time (the paper's Figs. 4–5),
+/// the paths seen from above, the circle's radius and the spread of the agents' centres
+/// (their agreement), the smallest distance between two quadrotors, and the cost parts.
+pub fn quadrotor_figures(
+    t: &Trajectories,
+    summary: &serde_json::Value,
+    q: &QuadrotorSpec,
+) -> anyhow::Result<Vec<Figure>> {
+    let cols = [column(t, "z_1")?, column(t, "z_2")?, column(t, "z_3")?];
+    let events = events_of(summary);
+    let mut figures = Vec::new();
+    for (k, &c) in cols.iter().enumerate() {
+        let mut f = Figure::over_steps(
+            &format!("position_{}.svg", k + 1),
+            format!("Position z{} over time", k + 1),
+            format!("z{} (m)", k + 1),
+        );
+        for (a, rows) in &t.by_agent {
+            f.series.push((
+                format!("agent {a}"),
+                rows.iter().map(|(s, v)| (*s as f64, v[c])).collect(),
+            ));
+        }
+        f.events = events.clone();
+        figures.push(f);
+    }
+    let mut top = Figure::over_steps("paths.svg", "Paths seen from above".into(), "z2 (m)".into());
+    top.x_desc = "z1 (m)".into();
+    for (a, rows) in &t.by_agent {
+        top.series.push((
+            format!("agent {a}"),
+            rows.iter().map(|(_, v)| (v[cols[0]], v[cols[1]])).collect(),
+        ));
+    }
+    figures.push(top);
+    // Radius per agent and the largest distance between two agents' centres.
+    let mut radius = Figure::over_steps(
+        "radius.svg",
+        "Circle radius chosen by each agent".into(),
+        "r (m)".into(),
+    );
+    let mut spread = Figure::over_steps(
+        "agreement.svg",
+        "Agreement on the circle".into(),
+        "spread over agents (m)".into(),
+    );
+    let mut by_agent: BTreeMap<u64, Vec<(f64, f64)>> = BTreeMap::new();
+    let (mut r_spread, mut c_spread) = (Vec::new(), Vec::new());
+    for rec in summary["per_step"].as_array().into_iter().flatten() {
+        let Some(params) = rec["task_parameters"].as_object() else {
+            continue;
+        };
+        let step = rec["step"].as_f64().unwrap_or(f64::NAN);
+        let vals: Vec<(u64, Vec<f64>)> = params
+            .iter()
+            .filter_map(|(id, v)| {
+                let v: Vec<f64> = v.as_array()?.iter().filter_map(|x| x.as_f64()).collect();
+                Some((id.parse().ok()?, v))
+            })
+            .filter(|(_, v)| v.len() == 4)
+            .collect();
+        for (id, v) in &vals {
+            by_agent.entry(*id).or_default().push((step, v[0]));
+        }
+        let mut rs = 0.0f64;
+        let mut cs = 0.0f64;
+        for (i, (_, a)) in vals.iter().enumerate() {
+            for (_, b) in &vals[i + 1..] {
+                rs = rs.max((a[0] - b[0]).abs());
+                let d2: f64 = (1..4).map(|k| (a[k] - b[k]).powi(2)).sum();
+                cs = cs.max(d2.sqrt());
+            }
+        }
+        r_spread.push((step, rs.max(1e-16)));
+        c_spread.push((step, cs.max(1e-16)));
+    }
+    radius.series = by_agent
+        .into_iter()
+        .map(|(a, p)| (format!("agent {a}"), p))
+        .collect();
+    radius.reference = Some((q.radius_max, "largest radius".into()));
+    spread.series = vec![
+        ("radius: max |ri − rj|".into(), r_spread),
+        ("centre: max ‖ci − cj‖".into(), c_spread),
+    ];
+    spread.log_y = true;
+    if !radius.series.is_empty() {
+        figures.push(radius);
+        figures.push(spread);
+    }
+    figures.push(distance_figure(t, &cols, q.collision_distance, summary));
+    figures.push(cost_figure(summary));
+    Ok(figures)
 }
 
 const COLORS: [RGBColor; 6] = [
@@ -532,6 +641,7 @@ pub fn plot_run(dir: &Path, relative_to: u32) -> anyhow::Result<Vec<PathBuf>> {
             satellite_figures(&t, &summary, relative_to, r_ref)?
         }
         TaskSpec::NarrowPath(np) => narrow_path_figures(&t, &summary, np)?,
+        TaskSpec::Quadrotors(q) => quadrotor_figures(&t, &summary, q)?,
     };
     figures.iter().map(|f| draw(f, dir)).collect()
 }

@@ -50,7 +50,7 @@ pub fn end_of_run(s: &Summary, dir: &Path) -> String {
     }
     let _ = writeln!(
         o,
-        "  violations    input {viol_u:.2e} N, state {viol_x:.2e} (SI)"
+        "  violations    input {viol_u:.2e}, state {viol_x:.2e} (SI units)"
     );
     let _ = writeln!(o, "  QP fallbacks  {}", s.qp_fallbacks);
     if s.qp_backend_fallbacks > 0 {

@@ -75,6 +75,7 @@ fn summary_reference_documents_every_field_works() {
         qp_time_s: 0.0,
         linearize_time_s: 0.0,
         wait_time_s: 0.0,
+        task_parameters: [(1, vec![2.0, 0.0, 0.0, 0.0])].into(),
     };
     let s = Summary {
         scenario: "x".into(),

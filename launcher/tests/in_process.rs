@@ -168,14 +168,82 @@ fn narrow_path_short_in_process_works() {
     }
 }
 
-/// Restructuring must not change a number: the first five in-process steps of both short
+/// The quadrotors' short variant, with its task switch: closed-loop positions 0.4 m apart
+/// (the collision rows hold on the predictions, so on the plant, which is the same model),
+/// inputs within bounds, the switch recorded, and every figure drawn.
+#[test]
+fn quadrotors_short_in_process_works() {
+    let s = scenario("quadrotors_short.toml");
+    let dir = tempdir(&s.name);
+    let (summary, _) = run_in_process(
+        &s,
+        &RunOptions {
+            steps: None,
+            out: Some(dir.clone()),
+            progress: false,
+        },
+    )
+    .unwrap();
+    assert_eq!(summary.steps_done, s.steps);
+    assert_eq!(summary.qp_fallbacks, 0);
+    assert_eq!(summary.events.len(), 1);
+    assert_eq!(summary.events[0].kind, "switch_task");
+    assert_eq!((summary.events[0].step, summary.events[0].epoch), (4, 1));
+    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 4 * s.steps as usize);
+    let mut min_dist = f64::INFINITY;
+    for step in rows.chunks(4) {
+        for r in step {
+            for (k, u) in r[12..15].iter().enumerate() {
+                let (lo, hi) = (s.constraints.input_min[k], s.constraints.input_max[k]);
+                assert!(*u >= lo && *u <= hi, "input out of bounds: {r:?}");
+            }
+        }
+        for i in 0..4 {
+            for j in i + 1..4 {
+                let d: f64 = (2..5).map(|c| (step[i][c] - step[j][c]).powi(2)).sum();
+                min_dist = min_dist.min(d.sqrt());
+            }
+        }
+    }
+    assert!(min_dist >= 0.4, "quadrotors {min_dist} m apart");
+    let params: Vec<usize> = summary
+        .per_step
+        .iter()
+        .map(|r| r.task_parameters.len())
+        .collect();
+    assert_eq!(
+        params,
+        [4, 4, 4, 4, 0, 0, 0, 0],
+        "circle parameters in phase 1"
+    );
+    for name in [
+        "position_1.svg",
+        "position_2.svg",
+        "position_3.svg",
+        "paths.svg",
+        "radius.svg",
+        "agreement.svg",
+        "distance.svg",
+        "cost.svg",
+    ] {
+        assert!(dir.join(name).exists(), "{name} missing");
+    }
+}
+
+/// Restructuring must not change a number: the first five in-process steps of the short
 /// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
 /// (made with this code; the satellites' also equal the code before the scenario-kind
 /// restructure). A change meant to alter the numbers regenerates them with
 /// `launcher run scenarios/<name>.toml --in-process --steps 5` and says why.
 #[test]
 fn short_scenarios_match_their_golden_trajectories_works() {
-    for name in ["satellites_short", "narrow_path_short"] {
+    for name in ["satellites_short", "narrow_path_short", "quadrotors_short"] {
         let s = scenario(&format!("{name}.toml"));
         let dir = tempdir(&format!("golden-{name}"));
         run_in_process(

@@ -362,6 +362,46 @@ fn narrow_path_processes_match_in_process_and_survive_a_kill_works() {
     );
 }
 
+/// The quadrotors' task switch as a runtime event: the launcher announces it, every agent
+/// process rebuilds its problem in place (no process restarts: the same pids), and the
+/// trajectories are bit-identical to the in-process run. A kill -9 after the switch is
+/// survived in the second phase.
+#[test]
+fn quadrotor_task_switch_in_processes_matches_in_process_works() {
+    let dir = std::env::temp_dir().join(format!("dyncoop-proc-qr-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = root().join("scenarios/quadrotors_short.toml");
+    run(&file, &dir.join("mp"), &[]);
+    run(&file, &dir.join("ip"), &["--in-process"]);
+    assert!(
+        std::fs::read(dir.join("mp/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("ip/trajectories.csv")).unwrap(),
+        "multi-process and in-process quadrotor trajectories differ"
+    );
+    let s = summary(&dir.join("mp"));
+    assert_eq!(s["events"][0]["kind"], "switch_task", "{s}");
+    assert_eq!(s["events"][0]["step"], 4);
+    assert!(s["failures"].as_array().unwrap().is_empty(), "{s}");
+    for a in 1..=4 {
+        let log = std::fs::read_to_string(dir.join(format!("mp/agent-{a}.log"))).unwrap();
+        assert!(log.contains("switched task"), "agent {a} did not switch");
+    }
+    // Long enough for the kill to land in the second phase.
+    let longer = dir.join("quadrotors_longer.toml");
+    let text = std::fs::read_to_string(&file).unwrap();
+    std::fs::write(&longer, text.replacen("steps = 8 ", "steps = 40 ", 1)).unwrap();
+    let out = dir.join("kill");
+    let mut child = run_cmd(&longer, &out).spawn().unwrap();
+    wait_for_steps(&out, 6, &mut child);
+    signal(&out, "agent-3", "-9");
+    let status = wait(child, "quadrotors with a killed agent");
+    assert!(status.success(), "{}", summary(&out));
+    let s = summary(&out);
+    assert_eq!(s["failures"][0]["agent"], 3, "the kill is recorded: {s}");
+    assert!(s["failures"][0]["step"].as_u64().unwrap() >= 5, "{s}");
+    assert_survivors(&out, &[1, 2, 4], 40);
+}
+
 /// A local process that finds the run's services and speaks on them in others' names:
 /// a second publisher on the plant's service sends malformed measurements and an
 /// actuation in agent 1's name; one on agent 2's service sends Shutdown to everyone and a

@@ -91,7 +91,7 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Plant<M, NX, NU> {
                 record::AgentStep {
                     x,
                     u,
-                    stats: *stats,
+                    stats: stats.clone(),
                 },
             );
         }

@@ -2,7 +2,7 @@
 //! and records every step to disk as it goes (`trajectories.csv`, `steps.jsonl`).
 
 use crate::{Plant, PlantError};
-use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Satellite};
+use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Quadrotor, Satellite};
 use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::scenario::ModelSpec;
@@ -66,6 +66,9 @@ pub fn run_plant(
         }
         ModelSpec::DoubleIntegrator { .. } => {
             run_plant_of(DoubleIntegrator, scenario, run, dir, steps)
+        }
+        ModelSpec::Quadrotor { .. } => {
+            run_plant_of(Quadrotor::default(), scenario, run, dir, steps)
         }
     }
 }
@@ -270,7 +273,10 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> PlantRun<'_, M, NX, 
             .iter()
             .map(|a| {
                 let act = &got[a].1;
-                (*a, (SVector::from_column_slice(&act.input), act.stats))
+                (
+                    *a,
+                    (SVector::from_column_slice(&act.input), act.stats.clone()),
+                )
             })
             .collect();
         let rec = self
@@ -326,13 +332,33 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                 tracing::warn!(from = %peer, "dropping a control message not from the launcher");
             }
             Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
-            Payload::Control(c @ Control::Topology { .. }) => st.pending.push_back(c),
+            Payload::Control(c @ (Control::Topology { .. } | Control::SwitchTask { .. })) => {
+                st.pending.push_back(c)
+            }
             _ => {}
         }
     }
     // Apply topologies that are due: from_step at or before the step under way (or about to start).
     let mut keep = VecDeque::new();
     while let Some(c) = st.pending.pop_front() {
+        if let Control::SwitchTask {
+            epoch, from_step, ..
+        } = c
+        {
+            // The same agents go on with another task: only the epoch changes, and inputs
+            // of the old one are void.
+            if from_step > step || epoch <= st.epoch {
+                if epoch > st.epoch {
+                    keep.push_back(c);
+                }
+                continue;
+            }
+            st.epoch = epoch;
+            st.scripted_done.insert(from_step);
+            got.clear();
+            tracing::info!(epoch, step, "plant adopted a task switch");
+            continue;
+        }
         let Control::Topology {
             epoch,
             from_step,

@@ -67,6 +67,9 @@ pub struct StepRecord {
     /// Mean over agents of the time spent waiting for neighbours' messages, s.
     #[serde(default, deserialize_with = "null_is_nan")]
     pub wait_time_s: f64,
+    /// Each agent's task parameters at its solution (tasks that have them).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub task_parameters: std::collections::BTreeMap<AgentId, Vec<f64>>,
 }
 
 /// What one agent contributed to a step: state and applied input (SI) and its solver figures.
@@ -92,7 +95,11 @@ pub fn record_step(
         agents: agents.keys().copied().collect(),
         ..Default::default()
     };
-    for a in agents.values() {
+    for (id, a) in agents {
+        if !a.stats.task_parameters.is_empty() {
+            rec.task_parameters
+                .insert(*id, a.stats.task_parameters.clone());
+        }
         for k in 0..a.u.len() {
             rec.max_input_violation = rec
                 .max_input_violation

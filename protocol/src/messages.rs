@@ -5,7 +5,7 @@ use crate::AgentId;
 use serde::{Deserialize, Serialize};
 
 /// Version of the message layout; a peer with another version is rejected on decode.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;
 
 /// Carried by every message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -60,6 +60,8 @@ pub struct Plan {
     pub cooperation_output: Vec<f64>,
     /// Predicted states `x(1..N)`, flattened `N × n_x`.
     pub predicted_states: Vec<f64>,
+    /// The task's own decision variables (the quadrotors' circle radius and centre).
+    pub parameters: Vec<f64>,
 }
 
 /// Plant → agents: the true states at the start of a step (SI), of every live agent.
@@ -70,7 +72,7 @@ pub struct Measurement {
 }
 
 /// Per-step solver figures an agent reports with its actuation.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct StepStats {
     /// Tracking, cooperation and change cost at the agent's local solution.
     pub cost: [f64; 3],
@@ -93,6 +95,9 @@ pub struct StepStats {
     pub qp_time: f64,
     /// Part of it in linearization and convexification, s.
     pub linearize_time: f64,
+    /// The task's own decision variables at the solution (the quadrotors' radius and
+    /// centre; empty for tasks without them).
+    pub task_parameters: Vec<f64>,
 }
 
 /// Agent → plant: the input to apply now (SI). (The plan it belongs to travels to the
@@ -144,6 +149,17 @@ pub enum Control {
         neighbours: Vec<(AgentId, Vec<AgentId>)>,
         /// Why the topology changed.
         cause: TopologyCause,
+    },
+    /// Every agent switches to phase `phase` of its task from `from_step` on (a scripted
+    /// `switch_task` event). It opens a new epoch like a topology change (the problems'
+    /// variables change, so messages of the old epoch are void), with the same agents.
+    SwitchTask {
+        /// New epoch.
+        epoch: u32,
+        /// First step of the new phase.
+        from_step: u32,
+        /// Phase index (0 is the task's first).
+        phase: u32,
     },
     /// Stop after the current step.
     Shutdown,

@@ -111,6 +111,16 @@ pub enum ModelSpec {
         #[serde(default = "one")]
         substeps: u32,
     },
+    /// The paper's 10-state quadrotor with inner attitude loops (the authors' constants),
+    /// state `[z₁, z₂, z₃, θ, φ, v₁, v₂, v₃, ω_θ, ω_φ]`, input `[u_θ, u_φ, u_T]`.
+    Quadrotor {
+        /// Prediction integrator.
+        #[serde(default = "euler")]
+        integrator: IntegratorKind,
+        /// Integrator sub-steps per sampling period in the prediction model.
+        #[serde(default = "one")]
+        substeps: u32,
+    },
 }
 
 fn euler() -> IntegratorKind {
@@ -219,6 +229,87 @@ pub enum TaskSpec {
     /// Narrow path (Section VI-A): agents swap places through a pathway between two walls
     /// `(x/a)^e + (y ∓ b)^e ≥ 1`, avoiding each other. Every agent needs a `goal`.
     NarrowPath(NarrowPathSpec),
+    /// Quadrotors (Section VI-B): fly a common circle with phase offsets, then, after a
+    /// `switch_task` event, follow the leader.
+    Quadrotors(QuadrotorSpec),
+}
+
+/// Parameters of the quadrotor task (the authors' values in `scenarios/quadrotors.toml`).
+///
+/// Phase 1 (circle): agent `i` (in file order, from 0) tracks
+/// `y_T(τ) ≈ c + r·(cos φ_i(t+τ), sin φ_i(t+τ))` with `φ_i(k) = 2π (k mod T)/T + i·Δφ`;
+/// radius `r` and centre `c` are its own decision variables, pushed up by
+/// `radius_weight·(radius_max − r)` and agreed on along the edges of the leader's star.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuadrotorSpec {
+    /// Hub of the cooperation star: cooperation terms couple it with every other agent
+    /// (collision avoidance couples all communication neighbours).
+    pub leader: AgentId,
+    /// Phase offset `Δφ` between consecutive agents on the circle, degrees.
+    pub phase_shift_deg: f64,
+    /// Bounds on the circle's radius, m.
+    pub radius_min: f64,
+    /// Upper radius bound, m (also the reference of the radius reward).
+    pub radius_max: f64,
+    /// Weight of the radius reward `radius_weight·(radius_max − r)`.
+    pub radius_weight: f64,
+    /// Weight of the altitude agreement relative to the circle terms.
+    pub altitude_weight: f64,
+    /// Least distance between predicted positions, m.
+    pub collision_distance: f64,
+    /// Least distance between reference outputs, m.
+    pub reference_collision_distance: f64,
+    /// Bounds of the reference states, inputs and outputs (`[task.reference]`).
+    pub reference: ReferenceBounds,
+    /// The second phase, entered by a `switch_task` event.
+    pub flocking: FlockingSpec,
+}
+
+/// The quadrotors' second phase: the leader follows a straight path, the others reach
+/// consensus with the leader.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlockingSpec {
+    /// Prediction horizon `N`.
+    pub horizon: u32,
+    /// Period `T` of the reference (1: a set point).
+    pub period: u32,
+    /// Outer (SQP) iterations.
+    pub sqp_iterations: u32,
+    /// Inner (ADMM) iterations.
+    pub admm_iterations: u32,
+    /// ADMM penalty.
+    pub admm_penalty: f64,
+    /// Where the leader's path starts (at the switch), m.
+    pub path_start: Vec<f64>,
+    /// Where it ends, m.
+    pub path_end: Vec<f64>,
+    /// Steps from start to end (then the path turns back).
+    pub path_steps: u32,
+    /// Weights of the followers' agreement with the leader per output component.
+    pub consensus_weights: Vec<f64>,
+    /// Exponent `e` of the agreement terms `w_c |y_c − y_c,leader|^e` (even; the paper
+    /// writes 2, the authors' code uses 4).
+    pub consensus_exponent: u32,
+}
+
+/// Bounds of an admissible reference: states `x_T`, inputs `u_T`, outputs `y_T`, SI.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceBounds {
+    /// Lower bounds of the reference states `x_T` (tighter than the states').
+    pub state_min: Vec<f64>,
+    /// Upper bounds of the reference states.
+    pub state_max: Vec<f64>,
+    /// Lower bounds of the reference inputs `u_T`.
+    pub input_min: Vec<f64>,
+    /// Upper bounds of the reference inputs.
+    pub input_max: Vec<f64>,
+    /// Lower bounds of the reference output `y_T` (the position).
+    pub output_min: Vec<f64>,
+    /// Upper bounds of the reference output.
+    pub output_max: Vec<f64>,
 }
 
 /// Parameters of the narrow-path task (the authors' values in `scenarios/narrow_path.toml`).
@@ -281,8 +372,23 @@ pub struct AgentSpec {
 pub struct EventSpec {
     /// The step from which the event is in effect.
     pub step: u32,
-    /// Agents leaving the system (e.g. deorbited).
+    /// What happens (`remove` by default).
+    #[serde(default)]
+    pub kind: EventKind,
+    /// Agents leaving the system (e.g. deorbited); `remove` events only.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub remove: Vec<AgentId>,
+}
+
+/// What a scripted event does.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// Agents leave (`remove` lists them).
+    #[default]
+    Remove,
+    /// Every agent switches to the task's next phase (the quadrotors' flocking).
+    SwitchTask,
 }
 
 /// Process runtime.
@@ -319,12 +425,14 @@ impl ModelSpec {
     pub fn nx(&self) -> usize {
         match self {
             ModelSpec::Satellite { .. } | ModelSpec::DoubleIntegrator { .. } => 4,
+            ModelSpec::Quadrotor { .. } => 10,
         }
     }
     /// Number of inputs.
     pub fn nu(&self) -> usize {
         match self {
             ModelSpec::Satellite { .. } | ModelSpec::DoubleIntegrator { .. } => 2,
+            ModelSpec::Quadrotor { .. } => 3,
         }
     }
     /// The model's name in scenario files.
@@ -332,6 +440,7 @@ impl ModelSpec {
         match self {
             ModelSpec::Satellite { .. } => "satellite",
             ModelSpec::DoubleIntegrator { .. } => "double_integrator",
+            ModelSpec::Quadrotor { .. } => "quadrotor",
         }
     }
 }
@@ -342,6 +451,14 @@ impl TaskSpec {
         match self {
             TaskSpec::Constellation { .. } => "constellation",
             TaskSpec::NarrowPath(_) => "narrow_path",
+            TaskSpec::Quadrotors(_) => "quadrotors",
+        }
+    }
+    /// Number of phases the task goes through (`switch_task` events move to the next).
+    pub fn phases(&self) -> usize {
+        match self {
+            TaskSpec::Quadrotors(_) => 2,
+            _ => 1,
         }
     }
     /// The model the task is defined for.
@@ -349,6 +466,7 @@ impl TaskSpec {
         match self {
             TaskSpec::Constellation { .. } => "satellite",
             TaskSpec::NarrowPath(_) => "double_integrator",
+            TaskSpec::Quadrotors(_) => "quadrotor",
         }
     }
 }
@@ -430,7 +548,8 @@ impl Scenario {
                 positive(*mass, "model.mass", &bad)?;
                 count((*substeps).into(), MAX_SUBSTEPS, "model.substeps", &bad)?;
             }
-            ModelSpec::DoubleIntegrator { substeps, .. } => {
+            ModelSpec::DoubleIntegrator { substeps, .. }
+            | ModelSpec::Quadrotor { substeps, .. } => {
                 count((*substeps).into(), MAX_SUBSTEPS, "model.substeps", &bad)?;
             }
         }
@@ -550,6 +669,15 @@ impl Scenario {
                 }
             }
             TaskSpec::NarrowPath(np) => np.validate(nx, nu, &bad)?,
+            TaskSpec::Quadrotors(q) => {
+                q.validate(nx, nu, &bad)?;
+                if !self.agent_ids().contains(&q.leader) {
+                    return Err(bad(
+                        "task.leader",
+                        format!("agent {} is not in the scenario", q.leader),
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -632,6 +760,7 @@ impl Scenario {
     ) -> Result<(), E> {
         let mut last = 0;
         let mut removed = BTreeSet::new();
+        let mut switches = 0;
         for (k, ev) in self.events.iter().enumerate() {
             if ev.step == 0 || ev.step >= self.steps {
                 return Err(bad(
@@ -646,6 +775,10 @@ impl Scenario {
                 ));
             }
             last = ev.step;
+            if ev.kind == EventKind::SwitchTask {
+                self.validate_switch(k, ev, &mut switches, &bad)?;
+                continue;
+            }
             if ev.remove.is_empty() {
                 return Err(bad(&format!("events[{k}].remove"), "names no agent".into()));
             }
@@ -666,6 +799,34 @@ impl Scenario {
         }
         if removed.len() == ids.len() {
             return Err(bad("events", "the events remove every agent".into()));
+        }
+        Ok(())
+    }
+
+    /// A `switch_task` event: the task has one more phase, and it lists no agents.
+    fn validate_switch<E>(
+        &self,
+        k: usize,
+        ev: &EventSpec,
+        switches: &mut usize,
+        bad: &impl Fn(&str, String) -> E,
+    ) -> Result<(), E> {
+        if !ev.remove.is_empty() {
+            return Err(bad(
+                &format!("events[{k}].remove"),
+                "a switch_task event removes no agents".into(),
+            ));
+        }
+        *switches += 1;
+        if *switches > self.task.phases() - 1 {
+            return Err(bad(
+                &format!("events[{k}].kind"),
+                format!(
+                    "the {} task has {} phase(s): no phase to switch to",
+                    self.task.name(),
+                    self.task.phases()
+                ),
+            ));
         }
         Ok(())
     }
@@ -699,18 +860,31 @@ impl Scenario {
                     }
                 }
             }
-            TaskSpec::Constellation { .. } => {
+            TaskSpec::Constellation { .. } | TaskSpec::Quadrotors(_) => {
                 for (field, set) in [("goal", a.goal.is_some()), ("weight", a.weight.is_some())] {
                     if set {
                         return Err(bad(
                             &format!("agents[{k}].{field}"),
-                            "the constellation task has no per-agent goal or weight".into(),
+                            format!(
+                                "the {} task has no per-agent goal or weight",
+                                self.task.name()
+                            ),
                         ));
                     }
                 }
             }
         }
         Ok(())
+    }
+
+    /// The phase a `switch_task` event at step `t` switches to (the events' order numbers
+    /// the phases from 1).
+    pub fn phase_switch_at(&self, t: u32) -> Option<u32> {
+        self.events
+            .iter()
+            .filter(|e| e.kind == EventKind::SwitchTask)
+            .position(|e| e.step == t)
+            .map(|k| k as u32 + 1)
     }
 
     /// Agent ids in file order.
@@ -788,39 +962,133 @@ impl NarrowPathSpec {
                 format!("must be finite and ≥ 0, got {}", self.weight),
             ));
         }
-        for (lo, hi, n, name) in [
-            (
-                &self.reference_state_min,
-                &self.reference_state_max,
-                nx,
-                "task.reference_state",
-            ),
-            (
-                &self.reference_input_min,
-                &self.reference_input_max,
-                nu,
-                "task.reference_input",
-            ),
-            (
-                &self.reference_output_min,
-                &self.reference_output_max,
-                2,
-                "task.reference_output",
-            ),
+        bounds(
+            [
+                (&self.reference_state_min, &self.reference_state_max, nx),
+                (&self.reference_input_min, &self.reference_input_max, nu),
+                (&self.reference_output_min, &self.reference_output_max, 2),
+            ],
+            "task.reference_",
+            bad,
+        )?;
+        Ok(())
+    }
+}
+
+impl ReferenceBounds {
+    fn validate<E>(
+        &self,
+        nx: usize,
+        nu: usize,
+        p: usize,
+        bad: &impl Fn(&str, String) -> E,
+    ) -> Result<(), E> {
+        bounds(
+            [
+                (&self.state_min, &self.state_max, nx),
+                (&self.input_min, &self.input_max, nu),
+                (&self.output_min, &self.output_max, p),
+            ],
+            "task.reference.",
+            bad,
+        )
+    }
+}
+
+impl QuadrotorSpec {
+    fn validate<E>(&self, nx: usize, nu: usize, bad: &impl Fn(&str, String) -> E) -> Result<(), E> {
+        if !self.phase_shift_deg.is_finite() {
+            return Err(bad("task.phase_shift_deg", "must be finite".into()));
+        }
+        positive(self.radius_min, "task.radius_min", bad)?;
+        positive(self.radius_max, "task.radius_max", bad)?;
+        if self.radius_min > self.radius_max {
+            return Err(bad(
+                "task.radius_max",
+                format!("below radius_min = {}", self.radius_min),
+            ));
+        }
+        for (v, name) in [
+            (self.radius_weight, "task.radius_weight"),
+            (self.altitude_weight, "task.altitude_weight"),
         ] {
-            dim(lo, n, &format!("{name}_min"), bad)?;
-            dim(hi, n, &format!("{name}_max"), bad)?;
-            for k in 0..n {
-                if lo[k].is_nan() || hi[k].is_nan() || lo[k] > hi[k] {
-                    return Err(bad(
-                        &format!("{name}_max"),
-                        format!("entry {k}: bound interval [{}, {}] is empty", lo[k], hi[k]),
-                    ));
-                }
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(name, format!("must be finite and ≥ 0, got {v}")));
             }
+        }
+        positive(self.collision_distance, "task.collision_distance", bad)?;
+        positive(
+            self.reference_collision_distance,
+            "task.reference_collision_distance",
+            bad,
+        )?;
+        self.reference.validate(nx, nu, 3, bad)?;
+        let f = &self.flocking;
+        count(f.horizon.into(), MAX_HORIZON, "task.flocking.horizon", &bad)?;
+        count(f.period.into(), MAX_HORIZON, "task.flocking.period", &bad)?;
+        count(
+            f.sqp_iterations.into(),
+            MAX_ITERATIONS,
+            "task.flocking.sqp_iterations",
+            &bad,
+        )?;
+        count(
+            f.admm_iterations.into(),
+            MAX_ITERATIONS,
+            "task.flocking.admm_iterations",
+            &bad,
+        )?;
+        positive(f.admm_penalty, "task.flocking.admm_penalty", bad)?;
+        count(
+            f.path_steps.into(),
+            MAX_STEPS,
+            "task.flocking.path_steps",
+            &bad,
+        )?;
+        for (v, name) in [
+            (&f.path_start, "task.flocking.path_start"),
+            (&f.path_end, "task.flocking.path_end"),
+            (&f.consensus_weights, "task.flocking.consensus_weights"),
+        ] {
+            dim(v, 3, name, bad)?;
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(bad(name, "must be finite".into()));
+            }
+        }
+        if f.consensus_weights.iter().any(|w| *w < 0.0) {
+            return Err(bad("task.flocking.consensus_weights", "must be ≥ 0".into()));
+        }
+        let e = f.consensus_exponent;
+        if e < 2 || !e.is_multiple_of(2) || e > 8 {
+            return Err(bad(
+                "task.flocking.consensus_exponent",
+                format!("must be 2, 4, 6 or 8, got {e}"),
+            ));
         }
         Ok(())
     }
+}
+
+/// Pairs of lower and upper bounds of the given lengths, named `{prefix}state_min` and so
+/// on, with non-empty intervals.
+fn bounds<E>(
+    pairs: [(&Vec<f64>, &Vec<f64>, usize); 3],
+    prefix: &str,
+    bad: &impl Fn(&str, String) -> E,
+) -> Result<(), E> {
+    for ((lo, hi, n), what) in pairs.into_iter().zip(["state", "input", "output"]) {
+        dim(lo, n, &format!("{prefix}{what}_min"), bad)?;
+        dim(hi, n, &format!("{prefix}{what}_max"), bad)?;
+        for k in 0..n {
+            if lo[k].is_nan() || hi[k].is_nan() || lo[k] > hi[k] {
+                return Err(bad(
+                    &format!("{prefix}{what}_max"),
+                    format!("entry {k}: bound interval [{}, {}] is empty", lo[k], hi[k]),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The parser quotes the offending line; a line of megabytes (a huge string value) must

@@ -38,6 +38,20 @@ pub struct Setup<M, const NX: usize, const NU: usize> {
     pub task: Arc<dyn CooperationObjective>,
     /// Iteration scheme.
     pub settings: SolverSettings,
+    /// The task's later phases, entered by `switch_task` events in order (phase `k ≥ 1`
+    /// is `phases[k − 1]`; phase 0 is the fields above).
+    pub phases: Vec<Phase<NX, NU>>,
+}
+
+/// A phase of a task: what its local problems are.
+#[derive(Clone)]
+pub struct Phase<const NX: usize, const NU: usize> {
+    /// Local problem specification (internal units).
+    pub spec: MpcSpec<NX, NU>,
+    /// The cooperation task.
+    pub task: Arc<dyn CooperationObjective>,
+    /// Iteration scheme.
+    pub settings: SolverSettings,
 }
 
 /// Code to run with a scenario's kind, compiled once per kind.
@@ -56,6 +70,16 @@ pub fn with_kind<W: WithKind>(s: &Scenario, w: W) -> W::Output {
     match &s.task {
         TaskSpec::Constellation { .. } => w.run(satellites::setup(s)),
         TaskSpec::NarrowPath(_) => w.run(narrow_path::setup(s)),
+        TaskSpec::Quadrotors(_) => w.run(quadrotors::setup(s)),
+    }
+}
+
+/// What a valid scenario file cannot show by itself: whether its kind can run it (the
+/// quadrotors' cached terminal design must match the scenario).
+pub fn check(s: &Scenario) -> Result<(), String> {
+    match &s.task {
+        TaskSpec::Quadrotors(_) => quadrotors::check(s),
+        _ => Ok(()),
     }
 }
 
@@ -104,6 +128,19 @@ impl<M: Model<NX, NU>, const NX: usize, const NU: usize> Setup<M, NX, NU> {
             self.settings,
             topo,
         )
+    }
+
+    /// Switch `solver` to phase `phase` (≥ 1) in epoch `epoch`; false if there is no such
+    /// phase.
+    pub fn switch(&self, solver: &mut AgentSolver<M, NX, NU>, epoch: u32, phase: u32) -> bool {
+        let Some(p) = (phase as usize)
+            .checked_sub(1)
+            .and_then(|k| self.phases.get(k))
+        else {
+            return false;
+        };
+        solver.switch_task(epoch, p.spec.clone(), p.task.clone(), p.settings);
+        true
     }
 
     /// The agents' initial states in the solver's units (file order).

@@ -9,7 +9,7 @@
 
 use super::{integrator, settings, Setup};
 use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, RowFn, SmoothTerm, SumTerm};
-use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec};
+use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec, TerminalKind};
 use dyncoop_dynamics::{DoubleIntegrator, Sampled, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, NarrowPathSpec, Scenario, TaskSpec};
 use dyncoop_protocol::AgentId;
@@ -63,7 +63,7 @@ impl CooperationObjective for NarrowPath {
 
     /// `W_i = c_i·a·δ² Σ_τ (√(1 + ‖y_T(τ) − goal_i‖²/δ²) − 1)`: quadratic near the goal,
     /// `c_i·a·δ·‖y_T − goal_i‖` far from it.
-    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
+    fn term(&self, me: AgentId, layout: &Layout, _t: u32) -> Box<dyn ObjectiveTerm> {
         let (goal, factor) = self.goals[&me];
         let d = self.spec.huber_delta;
         let k = factor * self.spec.weight * d * d;
@@ -158,6 +158,8 @@ pub fn setup(s: &Scenario) -> Setup<DoubleIntegrator, 4, 2> {
         outputs: vec![0, 1],
         // The authors apply the drop-curvature rule to satellites and quadrotors only.
         drop_curvature: false,
+        terminal: TerminalKind::Equality,
+        u_rest: [0.0; 2],
     };
     let goals = s
         .agents
@@ -185,6 +187,7 @@ pub fn setup(s: &Scenario) -> Setup<DoubleIntegrator, 4, 2> {
             goals,
         }),
         settings: settings(s),
+        phases: Vec::new(),
     }
 }
 

@@ -1,17 +1,339 @@
-//! The paper's quadrotors (Section VI-B). So far: the offline design of their
-//! reference-generic terminal ingredients ([`crate::terminal`]); the scenario kind itself
-//! (circle task, task switch) is not built yet.
+//! The paper's quadrotors (Section VI-B): four quadrotors fly a common circle with phase
+//! offsets, agreeing on its radius and centre (their own decision variables, shared on
+//! the leader's star), then, after a `switch_task` event, follow the leader along a line.
+//! All of them avoid each other (all-to-all copies of predicted states) and end their
+//! predictions in a reference-generic terminal set ([`crate::terminal`]), designed offline
+//! and cached beside the scenario (`scenarios/quadrotors.terminal.json`).
 //!
 //! About a reference, the Euler-sampled quadrotor's Jacobian depends on the reference only
 //! through `1/cos²` of its tilt angles (the `tan` in `v̇₁ = g tan θ`, `v̇₂ = g tan φ`), so
 //! `θ = (1/cos² θ_r, 1/cos² φ_r)` in `[1, 1/cos²(0.75)]²` for the references' tilt bound
 //! 0.75 rad.
 
-use crate::terminal::{Lpv, Terminal};
-use dyncoop_dynamics::{Integrator, Quadrotor};
+use super::{integrator, settings, Phase, Setup};
+use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, Quadratic, RowFn, SmoothTerm, SumTerm};
+use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec, TerminalKind};
+use crate::solver::SolverSettings;
+use crate::terminal::{Lpv, Terminal, TerminalSet};
+use dyncoop_dynamics::{Integrator, Quadrotor, Sampled, Scaling};
+use dyncoop_protocol::scenario::{EventKind, ModelSpec, QuadrotorSpec, Scenario, TaskSpec};
+use dyncoop_protocol::AgentId;
 use nalgebra::{DMatrix, DVector, SVector};
-use num_dual::Dual64;
+use num_dual::{Dual64, DualNum, HyperDual64};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// The cached terminal design (`launcher terminal-design` writes it).
+pub const CACHED_TERMINAL: &str = include_str!("../../../scenarios/quadrotors.terminal.json");
+
+/// The cached design, parsed.
+pub fn cached_terminal() -> CachedTerminal {
+    serde_json::from_str(CACHED_TERMINAL).expect("the cached terminal design parses")
+}
+
+/// Whether `s` can use the cached terminal design: the design depends on the model,
+/// weights and bounds, and a scenario that changes them needs a new one.
+pub fn check(s: &Scenario) -> Result<(), String> {
+    let cached = cached_terminal();
+    let want = TerminalInputs::of_scenario(s, cached.inputs.eps, cached.inputs.grid);
+    if want != cached.inputs {
+        return Err(format!(
+            "{}: the terminal design in scenarios/quadrotors.terminal.json was computed for \
+             other weights, bounds or sampling time (cached {:?}, scenario {:?}); compute \
+             a new one with `launcher terminal-design` (docs/terminal.md)",
+            s.name, cached.inputs, want
+        ));
+    }
+    Ok(())
+}
+
+/// `‖a − b‖² ≥ d²` between the positions (first three entries) at `a` and `b`.
+fn apart(a: usize, b: usize, d: f64) -> IneqRow {
+    IneqRow {
+        vars: vec![a, a + 1, a + 2, b, b + 1, b + 2],
+        f: Arc::new(|v: &[HyperDual64]| {
+            (v[0] - v[3]).powi(2) + (v[1] - v[4]).powi(2) + (v[2] - v[5]).powi(2)
+        }),
+        lo: d * d,
+        hi: f64::INFINITY,
+    }
+}
+
+/// Collision avoidance with every neighbour: on the predicted positions `x(1..N)` and on
+/// the reference outputs.
+fn collision_rows(layout: &Layout, d: f64, d_ref: f64) -> Vec<IneqRow> {
+    let mut rows = Vec::new();
+    for c in &layout.copies {
+        let j = c.owner;
+        let theirs_y = layout.copy(j).expect("the output is always copied");
+        for tau in 0..layout.period {
+            let own = layout.yt() + tau * layout.p;
+            rows.push(apart(own, theirs_y + tau * layout.p, d_ref));
+        }
+        for k in 1..=layout.horizon {
+            let theirs = layout
+                .copy_state(j, k)
+                .expect("the quadrotors share states");
+            rows.push(apart(layout.x(k), theirs, d));
+        }
+    }
+    rows
+}
+
+/// Phase 1: the circle.
+struct Circle {
+    spec: QuadrotorSpec,
+    /// Position of each agent in the file (its place on the circle).
+    place: BTreeMap<AgentId, usize>,
+}
+
+impl CooperationObjective for Circle {
+    /// Outputs and states of everyone (collisions); radius and centre on the star.
+    fn copied_blocks(&self, me: AgentId, of: AgentId) -> Vec<BlockKind> {
+        if me == self.spec.leader || of == self.spec.leader {
+            vec![BlockKind::Output, BlockKind::States, BlockKind::Params]
+        } else {
+            vec![BlockKind::Output, BlockKind::States]
+        }
+    }
+
+    fn parameter_bounds(&self) -> Vec<(f64, f64)> {
+        let r = &self.spec.reference;
+        let mut b = vec![(self.spec.radius_min, self.spec.radius_max)];
+        b.extend((0..3).map(|k| (r.output_min[k], r.output_max[k])));
+        b
+    }
+
+    /// The largest radius, centred where the agent starts (the authors' choice).
+    fn initial_parameters(&self, _me: AgentId, y0: &[f64]) -> Vec<f64> {
+        vec![self.spec.radius_max, y0[0], y0[1], y0[2]]
+    }
+
+    /// `Σ_τ (1/T)‖y_T(τ)[0..2] − c[0..2] − r(cos φ, sin φ)‖² + w_r(r_max − r)` and, on the
+    /// star, `(r − r_j)² + ‖c − c_j‖² + Σ_τ (w_a/T)(y_T,3(τ) − y_T,3,j(τ))²`, with
+    /// `φ = 2π((t+τ) mod T)/T + place·Δφ`.
+    fn term(&self, me: AgentId, layout: &Layout, t: u32) -> Box<dyn ObjectiveTerm> {
+        let tt = layout.period;
+        let offset = self.place[&me] as f64 * self.spec.phase_shift_deg.to_radians();
+        let pa = layout.params_at();
+        let mut terms: Vec<Box<dyn ObjectiveTerm>> = Vec::new();
+        for tau in 0..tt {
+            let phi =
+                2.0 * std::f64::consts::PI * ((t as usize + tau) % tt) as f64 / tt as f64 + offset;
+            let (cos, sin) = (phi.cos(), phi.sin());
+            let w = 1.0 / tt as f64;
+            let f: RowFn = Arc::new(move |v: &[HyperDual64]| {
+                ((v[0] - v[2] * cos - v[3]).powi(2) + (v[1] - v[2] * sin - v[4]).powi(2)) * w
+            });
+            let at = layout.yt() + tau * layout.p;
+            terms.push(Box::new(SmoothTerm {
+                part: CostPart::Cooperation,
+                vars: vec![at, at + 1, pa, pa + 1, pa + 2],
+                f,
+            }));
+        }
+        let (wr, rmax) = (self.spec.radius_weight, self.spec.radius_max);
+        terms.push(Box::new(SmoothTerm {
+            part: CostPart::Cooperation,
+            vars: vec![pa],
+            f: Arc::new(move |v: &[HyperDual64]| (-v[0] + rmax) * wr),
+        }));
+        let mut star = Quadratic::new(CostPart::Cooperation, layout.n);
+        for c in &layout.copies {
+            let Some(theirs) = layout.copy_range(c.owner, BlockKind::Params) else {
+                continue;
+            };
+            for k in 0..4 {
+                star.add_squared_residual(&[(pa + k, 1.0), (theirs.start + k, -1.0)], 0.0, 1.0);
+            }
+            let ty = layout.copy(c.owner).expect("the output is always copied");
+            for tau in 0..tt {
+                let (own, other) = (layout.yt() + tau * layout.p + 2, ty + tau * layout.p + 2);
+                star.add_squared_residual(
+                    &[(own, 1.0), (other, -1.0)],
+                    0.0,
+                    self.spec.altitude_weight / tt as f64,
+                );
+            }
+        }
+        terms.push(Box::new(star));
+        Box::new(SumTerm {
+            part: CostPart::Cooperation,
+            terms,
+        })
+    }
+
+    fn constraints(&self, _me: AgentId, layout: &Layout) -> Vec<IneqRow> {
+        collision_rows(
+            layout,
+            self.spec.collision_distance,
+            self.spec.reference_collision_distance,
+        )
+    }
+}
+
+/// Phase 2: the leader follows a line, the others agree with the leader.
+struct Flocking {
+    spec: QuadrotorSpec,
+    /// The step the phase begins at (the `switch_task` event's).
+    start: u32,
+}
+
+impl Flocking {
+    /// The leader's target at step `t`: from `path_start` to `path_end` in `path_steps`
+    /// steps, then back (the authors' path), then resting at the start.
+    fn target(&self, t: u32) -> [f64; 3] {
+        let f = &self.spec.flocking;
+        let n = f.path_steps as f64;
+        let k = t.saturating_sub(self.start) as f64;
+        let s = if k <= n {
+            k / n
+        } else if k <= 2.0 * n {
+            1.0 - (k - n) / n
+        } else {
+            0.0
+        };
+        std::array::from_fn(|c| f.path_start[c] + s * (f.path_end[c] - f.path_start[c]))
+    }
+}
+
+impl CooperationObjective for Flocking {
+    fn copied_blocks(&self, _me: AgentId, _of: AgentId) -> Vec<BlockKind> {
+        vec![BlockKind::Output, BlockKind::States]
+    }
+
+    /// Leader: `Σ_τ (1/T)‖y_T(τ) − y_r(t)‖²`. Others: `Σ_τ (1/T) Σ_c w_c (y_T,c(τ) −
+    /// ŷ_T,c,leader(τ))^e`.
+    fn term(&self, me: AgentId, layout: &Layout, t: u32) -> Box<dyn ObjectiveTerm> {
+        let tt = layout.period;
+        let w = 1.0 / tt as f64;
+        let mut q = Quadratic::new(CostPart::Cooperation, layout.n);
+        let mut terms: Vec<Box<dyn ObjectiveTerm>> = Vec::new();
+        if me == self.spec.leader {
+            let target = self.target(t);
+            for tau in 0..tt {
+                for (c, goal) in target.iter().enumerate() {
+                    q.add_squared_residual(&[(layout.yt() + tau * layout.p + c, 1.0)], *goal, w);
+                }
+            }
+        } else if let Some(theirs) = layout.copy(self.spec.leader) {
+            let e = self.spec.flocking.consensus_exponent as i32;
+            for tau in 0..tt {
+                for (c, &wc) in self.spec.flocking.consensus_weights.iter().enumerate() {
+                    let k = wc * w;
+                    let at = tau * layout.p + c;
+                    terms.push(Box::new(SmoothTerm {
+                        part: CostPart::Cooperation,
+                        vars: vec![layout.yt() + at, theirs + at],
+                        f: Arc::new(move |v: &[HyperDual64]| (v[0] - v[1]).powi(e) * k),
+                    }));
+                }
+            }
+        }
+        terms.push(Box::new(q));
+        Box::new(SumTerm {
+            part: CostPart::Cooperation,
+            terms,
+        })
+    }
+
+    fn constraints(&self, _me: AgentId, layout: &Layout) -> Vec<IneqRow> {
+        collision_rows(
+            layout,
+            self.spec.collision_distance,
+            self.spec.reference_collision_distance,
+        )
+    }
+}
+
+/// The solver's pieces for a quadrotor scenario (SI units: every quantity is of order
+/// one to twenty).
+pub fn setup(s: &Scenario) -> Setup<Quadrotor, 10, 3> {
+    let ModelSpec::Quadrotor {
+        integrator: integ,
+        substeps,
+    } = s.model
+    else {
+        panic!("the quadrotors need the quadrotor model (validated scenarios only)")
+    };
+    let TaskSpec::Quadrotors(qs) = &s.task else {
+        panic!("the quadrotor kind needs the quadrotors task (validated scenarios only)")
+    };
+    let model = Sampled {
+        model: Quadrotor::default(),
+        h: s.sampling_time,
+        integrator: integrator(integ),
+        substeps: substeps as usize,
+        scaling: Scaling::identity(),
+    };
+    let terminal = TerminalKind::Set(Arc::new(TerminalSet {
+        design: cached_terminal().terminal,
+        theta: Arc::new(|x: &[HyperDual64]| {
+            vec![(x[3].cos().powi(2)).recip(), (x[4].cos().powi(2)).recip()]
+        }),
+    }));
+    let arr10 = |v: &[f64]| -> [f64; 10] { std::array::from_fn(|i| v[i]) };
+    let arr3 = |v: &[f64]| -> [f64; 3] { std::array::from_fn(|i| v[i]) };
+    let (c, r) = (&s.constraints, &qs.reference);
+    let spec = |horizon: u32, period: u32| MpcSpec {
+        horizon: horizon as usize,
+        period: period as usize,
+        q: arr10(&s.cost.state_weights),
+        r: arr3(&s.cost.input_weights),
+        change_weight: s.cost.change_weight,
+        x_lb: arr10(&c.state_min),
+        x_ub: arr10(&c.state_max),
+        u_lb: arr3(&c.input_min),
+        u_ub: arr3(&c.input_max),
+        xt_lb: arr10(&r.state_min),
+        xt_ub: arr10(&r.state_max),
+        ut_lb: arr3(&r.input_min),
+        ut_ub: arr3(&r.input_max),
+        yt_lb: r.output_min.clone(),
+        yt_ub: r.output_max.clone(),
+        period_offset: [0.0; 10],
+        outputs: vec![0, 1, 2],
+        drop_curvature: true,
+        terminal: terminal.clone(),
+        u_rest: [0.0, 0.0, model.model.hover_thrust()],
+    };
+    let f = &qs.flocking;
+    let start = s
+        .events
+        .iter()
+        .find(|e| e.kind == EventKind::SwitchTask)
+        .map_or(s.steps, |e| e.step);
+    let place = s
+        .agents
+        .iter()
+        .enumerate()
+        .map(|(k, a)| (a.id, k))
+        .collect();
+    Setup {
+        kind: "quadrotors",
+        model,
+        spec: spec(s.mpc.horizon, s.mpc.period),
+        task: Arc::new(Circle {
+            spec: qs.clone(),
+            place,
+        }),
+        settings: settings(s),
+        phases: vec![Phase {
+            spec: spec(f.horizon, f.period),
+            task: Arc::new(Flocking {
+                spec: qs.clone(),
+                start,
+            }),
+            settings: SolverSettings {
+                sqp_iterations: f.sqp_iterations as usize,
+                admm_iterations: f.admm_iterations as usize,
+                rho: f.admm_penalty,
+                backend: s.mpc.qp_backend,
+            },
+        }],
+    }
+}
 
 /// Everything the terminal design depends on; kept with its result, so that a cached
 /// design can be checked against the current inputs.
@@ -77,6 +399,28 @@ impl TerminalInputs {
             u_max: vec![pi / 9.0, pi / 9.0, 19.62],
             ut_min: vec![-0.3, -0.3, 0.05],
             ut_max: vec![0.3, 0.3, 19.5],
+        }
+    }
+
+    /// What a scenario's design depends on, with the design choices `eps` and `grid`.
+    pub fn of_scenario(s: &Scenario, eps: f64, grid: usize) -> Self {
+        let (c, TaskSpec::Quadrotors(q)) = (&s.constraints, &s.task) else {
+            panic!("a quadrotor scenario (validated scenarios only)")
+        };
+        Self {
+            model: Quadrotor::default(),
+            h: s.sampling_time,
+            q: s.cost.state_weights.clone(),
+            r: s.cost.input_weights.clone(),
+            eps,
+            tilt_max: q.reference.state_max[3].max(q.reference.state_max[4]),
+            grid,
+            x_max: c.state_max.clone(),
+            xt_max: q.reference.state_max.clone(),
+            u_min: c.input_min.clone(),
+            u_max: c.input_max.clone(),
+            ut_min: q.reference.input_min.clone(),
+            ut_max: q.reference.input_max.clone(),
         }
     }
 

@@ -3,7 +3,7 @@
 
 use super::{integrator, settings, Setup};
 use crate::nlp::{CostPart, ObjectiveTerm, Quadratic};
-use crate::problem::{CooperationObjective, Layout, MpcSpec};
+use crate::problem::{CooperationObjective, Layout, MpcSpec, TerminalKind};
 use dyncoop_dynamics::{Sampled, Satellite, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, Scenario, TaskSpec};
 use dyncoop_protocol::AgentId;
@@ -89,6 +89,8 @@ pub fn setup(s: &Scenario) -> Setup<Satellite, 4, 2> {
         period_offset: [0.0, 2.0 * PI, 0.0, 0.0],
         outputs: vec![1],
         drop_curvature: true,
+        terminal: TerminalKind::Equality,
+        u_rest: [0.0; 2],
     };
     Setup {
         kind: "satellites",
@@ -99,6 +101,7 @@ pub fn setup(s: &Scenario) -> Setup<Satellite, 4, 2> {
             weight,
         }),
         settings: settings(s),
+        phases: Vec::new(),
     }
 }
 
@@ -113,7 +116,7 @@ pub struct Constellation {
 }
 
 impl CooperationObjective for Constellation {
-    fn term(&self, me: AgentId, layout: &Layout) -> Box<dyn ObjectiveTerm> {
+    fn term(&self, me: AgentId, layout: &Layout, _t: u32) -> Box<dyn ObjectiveTerm> {
         let mut quad = Quadratic::new(CostPart::Cooperation, layout.n);
         let w = self.weight * layout.copies.len() as f64;
         for c in &layout.copies {
