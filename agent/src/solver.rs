@@ -125,6 +125,8 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     /// The candidate of the coming step when it is not the shifted solution (after a task
     /// switch).
     next_candidate: Option<Vec<f64>>,
+    /// The task's phase in force (0 until a switch).
+    phase: u32,
     prev: Option<Vec<f64>>,
     /// Multipliers of the equality rows (the local QP's last).
     lambda: Vec<f64>,
@@ -168,6 +170,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             topology: topology.to_vec(),
             holders,
             next_candidate: None,
+            phase: 0,
             prev: None,
             lambda: vec![0.0; m_eq],
             nu: vec![0.0; m_in],
@@ -315,8 +318,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.omit_change_once = true;
     }
 
-    /// Switch to another task (a phase of the scenario's task) from the next step on, in
-    /// epoch `epoch`, keeping the topology.
+    /// Switch to phase `phase` of the scenario's task from the next step on, in epoch
+    /// `epoch`, keeping the topology. A switch to the phase in force (announced again after
+    /// a topology change) only adopts the epoch.
     ///
     /// The variables change, so every multiplier and the working set start again (the
     /// authors drop them too). The next candidate is the old solution shifted and
@@ -325,10 +329,16 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
     pub fn switch_task(
         &mut self,
         epoch: u32,
+        phase: u32,
         spec: MpcSpec<NX, NU>,
         coop: Arc<dyn CooperationObjective>,
         settings: SolverSettings,
     ) {
+        if phase == self.phase {
+            self.epoch = epoch;
+            return;
+        }
+        self.phase = phase;
         let layout = layout_for(coop.as_ref(), self.id, &spec, &self.topology);
         let params: Vec<f64> = match (coop.parameter_bounds().len(), self.layout.params) {
             (0, _) => Vec::new(),

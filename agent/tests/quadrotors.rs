@@ -153,3 +153,37 @@ fn task_switch_rebuilds_the_problems_works() {
     }
     assert!(min_dist >= 0.4, "quadrotors {min_dist} m apart");
 }
+
+/// The cached terminal design serves exactly the scenarios it was computed for: the
+/// shipped files pass, and a scenario that changes what the design depends on (weights,
+/// the integrator, an asymmetric bound) is refused with a message naming the cause.
+#[test]
+fn cached_terminal_design_is_checked_against_the_scenario_works() {
+    let full = Scenario::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../scenarios/quadrotors.toml"
+    )))
+    .unwrap();
+    for s in [&full, &short()] {
+        assert_eq!(quadrotors::check(s), Ok(()), "{}", s.name);
+    }
+    let mut weights = short();
+    weights.cost.state_weights[0] = 1.0;
+    let mut rk4 = short();
+    rk4.model = dyncoop_protocol::scenario::ModelSpec::Quadrotor {
+        integrator: dyncoop_protocol::scenario::IntegratorKind::Rk4,
+        substeps: 1,
+    };
+    let mut asymmetric = short();
+    if let dyncoop_protocol::scenario::TaskSpec::Quadrotors(q) = &mut asymmetric.task {
+        q.reference.state_min[3] = -1.0;
+    }
+    for (s, says) in [
+        (weights, "other weights"),
+        (rk4, "Euler"),
+        (asymmetric, "task.reference.state_min"),
+    ] {
+        let e = quadrotors::check(&s).unwrap_err();
+        assert!(e.contains(says), "{e}");
+    }
+}

@@ -56,6 +56,8 @@ struct Launch {
     run: u64,
     epoch: u32,
     alive: BTreeSet<AgentId>,
+    /// A task switch announced but not yet in force: `(from_step, phase)`.
+    pending_switch: Option<(u32, u32)>,
 }
 
 impl Launch {
@@ -102,12 +104,19 @@ impl Launch {
             },
             &s.agent_ids(),
         )?;
-        Ok(self.epoch)
+        let epoch = self.epoch;
+        // A switch announced for a later step has the lower epoch, and agents and plant
+        // drop what is older than the epoch they are in: announce it again after this.
+        if let Some((f, phase)) = self.pending_switch.filter(|(f, _)| from_step <= *f) {
+            self.announce_switch(s, f, phase)?;
+        }
+        Ok(epoch)
     }
 
     /// Announce a task switch to `phase` from `from_step` on: a new epoch, same agents.
     fn announce_switch(&mut self, s: &Scenario, from_step: u32, phase: u32) -> anyhow::Result<u32> {
         self.epoch += 1;
+        self.pending_switch = Some((from_step, phase));
         tracing::info!(
             epoch = self.epoch,
             from_step,
@@ -304,6 +313,7 @@ fn supervise_inner(
         run: ctx.run,
         epoch: 0,
         alive: s.agent_ids().into_iter().collect(),
+        pending_switch: None,
     };
     ready_barrier(ctx, &mut l, children)?;
     let all = s.agent_ids();
@@ -485,6 +495,10 @@ impl Supervisor<'_, '_> {
                         self.report_progress(m.header.step);
                     }
                     self.latest = m.header.step;
+                    // The plant publishes a switch's first step only once it is in force.
+                    if self.l.pending_switch.is_some_and(|(f, _)| f <= self.latest) {
+                        self.l.pending_switch = None;
+                    }
                 }
                 Payload::Finished { error } if peer == "plant" => inbox.finished = Some(error),
                 Payload::RemoveRequest { agents } if peer == REMOTE => inbox.requests.push(agents),

@@ -24,8 +24,8 @@ pub struct Figure {
     pub y_desc: String,
     /// Series.
     pub series: Vec<(String, Vec<(f64, f64)>)>,
-    /// Steps at which the topology changed.
-    pub events: Vec<f64>,
+    /// Events (topology changes, task switches): step and what happened.
+    pub events: Vec<(f64, String)>,
     /// Logarithmic y axis.
     pub log_y: bool,
     /// A horizontal reference line (value, label).
@@ -126,10 +126,19 @@ fn column(t: &Trajectories, name: &str) -> anyhow::Result<usize> {
         .with_context(|| format!("trajectories.csv has no column {name}"))
 }
 
-fn events_of(summary: &serde_json::Value) -> Vec<f64> {
+fn events_of(summary: &serde_json::Value) -> Vec<(f64, String)> {
+    let what = |kind: &str| match kind {
+        "switch_task" => "task switch",
+        "failure" => "failure",
+        _ => "topology change",
+    };
     summary["events"]
         .as_array()
-        .map(|a| a.iter().filter_map(|e| e["step"].as_f64()).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|e| Some((e["step"].as_f64()?, what(e["kind"].as_str()?).into())))
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -521,7 +530,8 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
                     legend.push((shape.label.clone(), style, shape.filled));
                 }
             }
-            for &e in &f.events {
+            for (e, what) in &f.events {
+                let e = *e;
                 c.draw_series(DashedLineSeries::new(
                     vec![(e, y0), (e, y1)],
                     6,
@@ -530,7 +540,7 @@ pub fn draw(f: &Figure, dir: &Path) -> anyhow::Result<PathBuf> {
                 ))
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
                 legend.push((
-                    format!("topology change (t = {e})"),
+                    format!("{what} (t = {e})"),
                     BLACK.mix(0.6).stroke_width(1),
                     false,
                 ));

@@ -400,6 +400,30 @@ fn quadrotor_task_switch_in_processes_matches_in_process_works() {
     assert_eq!(s["failures"][0]["agent"], 3, "the kill is recorded: {s}");
     assert!(s["failures"][0]["step"].as_u64().unwrap() >= 5, "{s}");
     assert_survivors(&out, &[1, 2, 4], 40);
+
+    // A kill while the switch is announced but not in force (during step 3; the first
+    // phase's steps are slowed to the paper's iterations so that the kill lands there):
+    // the new topology outranks the switch's epoch, so the launcher announces the switch
+    // again, and the survivors still switch at step 4.
+    let pending = dir.join("quadrotors_pending.toml");
+    let text = text
+        .replacen("sqp_iterations = 3 ", "sqp_iterations = 10 ", 1)
+        .replacen("admm_iterations = 10 ", "admm_iterations = 55 ", 1)
+        .replacen("steps = 8 ", "steps = 12 ", 1);
+    std::fs::write(&pending, text).unwrap();
+    let out = dir.join("pending");
+    let mut child = run_cmd(&pending, &out).spawn().unwrap();
+    wait_for_steps(&out, 3, &mut child);
+    signal(&out, "agent-2", "-9");
+    let status = wait(child, "quadrotors with a kill before the switch");
+    assert!(status.success(), "{}", summary(&out));
+    let s = summary(&out);
+    assert_eq!(s["failures"][0]["agent"], 2, "the kill is recorded: {s}");
+    assert_survivors(&out, &[1, 3, 4], 12);
+    for a in [1, 3, 4] {
+        let log = std::fs::read_to_string(out.join(format!("agent-{a}.log"))).unwrap();
+        assert!(log.contains("switched task"), "agent {a} did not switch");
+    }
 }
 
 /// A local process that finds the run's services and speaks on them in others' names:

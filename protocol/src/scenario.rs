@@ -768,10 +768,15 @@ impl Scenario {
                     format!("{} is not inside the run (1..{})", ev.step, self.steps),
                 ));
             }
-            if ev.step < last {
+            // One event per step: the plant holds a step for its scripted event, and one
+            // `remove` lists every agent leaving then.
+            if ev.step <= last {
                 return Err(bad(
                     &format!("events[{k}].step"),
-                    "events must be in step order".into(),
+                    format!(
+                        "events must be in increasing step order, one per step (step {} follows step {last}; one event can remove several agents)",
+                        ev.step
+                    ),
                 ));
             }
             last = ev.step;

@@ -139,7 +139,7 @@ impl<M: Model<NX, NU>, const NX: usize, const NU: usize> Setup<M, NX, NU> {
         else {
             return false;
         };
-        solver.switch_task(epoch, p.spec.clone(), p.task.clone(), p.settings);
+        solver.switch_task(epoch, phase, p.spec.clone(), p.task.clone(), p.settings);
         true
     }
 

@@ -35,6 +35,41 @@ pub fn cached_terminal() -> CachedTerminal {
 /// Whether `s` can use the cached terminal design: the design depends on the model,
 /// weights and bounds, and a scenario that changes them needs a new one.
 pub fn check(s: &Scenario) -> Result<(), String> {
+    // The design is for the Euler-sampled model and symmetric boxes, which is what the
+    // cached inputs record (their maxima).
+    if !matches!(
+        s.model,
+        ModelSpec::Quadrotor {
+            integrator: dyncoop_protocol::scenario::IntegratorKind::Euler,
+            substeps: 1,
+        }
+    ) {
+        return Err(format!(
+            "{}: the cached terminal design is for the Euler-sampled quadrotor with one \
+             substep (model.integrator = \"euler\", model.substeps = 1)",
+            s.name
+        ));
+    }
+    if let TaskSpec::Quadrotors(q) = &s.task {
+        let c = &s.constraints;
+        let symmetric = |lo: &[f64], hi: &[f64]| lo.iter().zip(hi).all(|(l, h)| *l == -*h);
+        for (lo, hi, field) in [
+            (&c.state_min, &c.state_max, "constraints.state_min"),
+            (
+                &q.reference.state_min,
+                &q.reference.state_max,
+                "task.reference.state_min",
+            ),
+        ] {
+            if !symmetric(lo, hi) {
+                return Err(format!(
+                    "{}: field `{field}` must be the negative of its maximum: the terminal \
+                     design is for symmetric state bounds",
+                    s.name
+                ));
+            }
+        }
+    }
     let cached = cached_terminal();
     let want = TerminalInputs::of_scenario(s, cached.inputs.eps, cached.inputs.grid);
     if want != cached.inputs {
