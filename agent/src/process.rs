@@ -290,7 +290,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     id: AgentId,
     run: u64,
 ) -> Result<(), AgentProcessError> {
-    let ns = RunNamespace::for_run(run);
+    let ns = RunNamespace::for_run(run, scenario.agents.len());
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
     ep.connect("launcher")?;

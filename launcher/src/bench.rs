@@ -132,3 +132,102 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
     let _ = std::fs::remove_dir_all(&base);
     Ok(out)
 }
+
+/// A chain of `n` copies of `base`'s first agent, each `base`'s second agent's angle
+/// further on (the satellites: 25° apart), without events.
+pub fn chain(base: &Scenario, n: usize) -> anyhow::Result<Scenario> {
+    anyhow::ensure!(
+        base.agents.len() >= 2 && base.agents[0].x0.len() >= 2,
+        "{}: a chain needs a scenario with two agents to take the spacing from",
+        base.name
+    );
+    let (x0, dx) = (
+        &base.agents[0].x0,
+        base.agents[1].x0[1] - base.agents[0].x0[1],
+    );
+    let mut s = base.clone();
+    s.name = format!("{}_chain_{n}", base.name);
+    s.events.clear();
+    s.agents = (0..n)
+        .map(|i| {
+            let mut a = base.agents[0].clone();
+            a.id = i as u32 + 1;
+            a.x0 = x0.clone();
+            a.x0[1] = x0[1] + dx * i as f64;
+            a
+        })
+        .collect();
+    s.edges = (1..n as u32).map(|i| [i, i + 1]).collect();
+    s.validate(&s.name.clone())?;
+    Ok(s)
+}
+
+/// `launcher scale`: chains of each size in `sizes` as processes, `steps` steps each: the
+/// median step, the same per agent and core (constant if the time grows linearly in
+/// agents per core), and the share of it spent waiting.
+pub fn scale(base: &Scenario, sizes: &[usize], steps: u32) -> anyhow::Result<String> {
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as f64;
+    let dir = std::env::temp_dir().join(format!("dyncoop-scale-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut out = String::new();
+    writeln!(
+        out,
+        "chains of {} ({steps} steps each, as processes, {cores} cores); medians over steps",
+        base.name
+    )?;
+    writeln!(
+        out,
+        "  {:>6} {:>9} {:>16} {:>11} {:>9}",
+        "agents", "step s", "s per agent-core", "wait share", "shm MB"
+    )?;
+    for &n in sizes {
+        let s = chain(base, n)?;
+        let opts = RunOptions {
+            steps: Some(steps),
+            out: Some(dir.join(format!("{n}"))),
+            progress: false,
+        };
+        let shm = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let watch = {
+            let (shm, stop) = (shm.clone(), Arc::new(AtomicBool::new(false)));
+            let s2 = stop.clone();
+            let h = std::thread::spawn(move || {
+                while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+                    shm.fetch_max(dev_shm_bytes(), std::sync::atomic::Ordering::Relaxed);
+                    std::thread::sleep(std::time::Duration::from_millis(200));
+                }
+            });
+            (stop, h)
+        };
+        let result = run_processes(&s, &opts, Arc::new(AtomicBool::new(false)));
+        watch.0.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = watch.1.join();
+        let (mp, _) = result?;
+        let f = figures(&mp);
+        let wait_share = median(mp.per_step.iter().map(|r| r.wait_share).collect());
+        writeln!(
+            out,
+            "  {:>6} {:>9.3} {:>16.4} {:>11.2} {:>9.0}",
+            n,
+            f.step,
+            f.step * cores / n as f64,
+            wait_share,
+            shm.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e6
+        )?;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(out)
+}
+
+/// Bytes in `/dev/shm` (iceoryx2's shared memory), as its blocks in use.
+fn dev_shm_bytes() -> u64 {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .filter_map(|e| e.metadata().ok())
+                .map(|m| m.blocks() * 512)
+                .sum()
+        })
+        .unwrap_or(0)
+}

@@ -60,6 +60,18 @@ enum Command {
         #[arg(long, value_parser = ["clarabel", "active-set"])]
         qp_backend: Option<String>,
     },
+    /// Per-step time of chains of 8 to 64 agents as processes (the scale benchmark).
+    Scale {
+        /// The scenario whose first two agents make the chain.
+        #[arg(default_value = "scenarios/satellites_short.toml")]
+        scenario: PathBuf,
+        /// Chain lengths.
+        #[arg(long, value_delimiter = ',', default_values_t = [8usize, 16, 32, 64])]
+        agents: Vec<usize>,
+        /// Steps per chain.
+        #[arg(long, default_value_t = 3)]
+        steps: u32,
+    },
     /// Draw the run's figures again from its recorded files.
     Plot {
         /// The run folder.
@@ -151,6 +163,14 @@ fn run() -> anyhow::Result<()> {
                 "{}",
                 dyncoop_launcher::bench::compare(&s, steps, &backends)?
             );
+        }
+        Command::Scale {
+            scenario,
+            agents,
+            steps,
+        } => {
+            let s = load_with_backend(&scenario, None)?;
+            print!("{}", dyncoop_launcher::bench::scale(&s, &agents, steps)?);
         }
         Command::Plot { run, relative_to } => {
             for p in dyncoop_launcher::plot::plot_run(&run, relative_to)? {

@@ -142,15 +142,14 @@ pub fn run_processes(
     opts: &RunOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<(Summary, PathBuf)> {
-    let most = dyncoop_protocol::ipc::MAX_SUBSCRIBERS - 1;
+    let most = dyncoop_protocol::ipc::MAX_AGENTS;
     if s.agents.len() > most {
         bail!(
-            "{} has {} agents; a process run holds at most {most} (each agent's messages \
-             reach every other agent, the plant and the launcher, and a service has at most \
-             {} subscribers); run it with --in-process",
+            "{} has {} agents; a process run holds at most {most} (every agent hears every \
+             agent, so its shared memory grows with the square of the agents); run it with \
+             --in-process",
             s.name,
             s.agents.len(),
-            dyncoop_protocol::ipc::MAX_SUBSCRIBERS
         );
     }
     let folder = crate::prepare_run(s, opts)?;
@@ -167,7 +166,7 @@ pub fn run_processes(
         dir.join("run.json"),
         serde_json::json!({ "run": run, "launcher_pid": std::process::id() }).to_string(),
     )?;
-    let ns = RunNamespace::for_run(run);
+    let ns = RunNamespace::for_run(run, s.agents.len());
     // Before any clean-up of dead nodes, which may reach iceoryx2's global configuration.
     ns.install_global_config();
     let stale = RunNamespace::clean_stale_runs();

@@ -20,7 +20,7 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
             run_dir.display()
         );
     }
-    let ns = RunNamespace::for_run(run);
+    let ns = RunNamespace::for_run(run, ids.len());
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
     ep.connect("launcher")?;

@@ -426,6 +426,26 @@ fn quadrotor_task_switch_in_processes_matches_in_process_works() {
     }
 }
 
+/// 40 agents as processes (more than the 31 that iceoryx2's old fixed per-service limits
+/// allowed; the limits now follow from the scenario): a chain of the light satellites,
+/// two steps, bit-identical to the in-process run.
+#[test]
+fn forty_agents_as_processes_works() {
+    let (file, dir) = light_scenario("forty", 2, false);
+    let base = dyncoop_protocol::Scenario::load(&file).unwrap();
+    let chain = dyncoop_launcher::bench::chain(&base, 40).unwrap();
+    let file = dir.join("chain.toml");
+    std::fs::write(&file, chain.to_toml()).unwrap();
+    run(&file, &dir.join("mp"), &[]);
+    run(&file, &dir.join("ip"), &["--in-process"]);
+    assert_eq!(rows(&dir.join("mp")).len(), 80);
+    assert!(
+        std::fs::read(dir.join("mp/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("ip/trajectories.csv")).unwrap(),
+        "multi-process and in-process trajectories of 40 agents differ"
+    );
+}
+
 /// A local process that finds the run's services and speaks on them in others' names:
 /// a second publisher on the plant's service sends malformed measurements and an
 /// actuation in agent 1's name; one on agent 2's service sends Shutdown to everyone and a
@@ -443,8 +463,8 @@ fn hostile_messages_are_dropped_works() {
     let run_json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     let run_id = run_json["run"].as_u64().unwrap();
-    let ns = RunNamespace::for_run(run_id);
     let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
+    let ns = RunNamespace::for_run(run_id, agents.len());
     let mut fake_plant = Endpoint::new(&ns, "plant").unwrap();
     let mut fake_agent = Endpoint::new(&ns, "agent-2").unwrap();
     for a in agents {

@@ -39,19 +39,30 @@ pub struct RunNamespace {
     pub prefix: String,
     /// Root folder of iceoryx2's files for this run.
     pub root: String,
+    /// Agents of the run: iceoryx2's per-service limits are derived from it.
+    pub agents: usize,
 }
 
 impl RunNamespace {
-    /// The namespace of run `run` (a hash of the run folder).
+    /// The namespace of run `run` (a hash of the run folder) with `agents` agents. Every
+    /// process of the run must give the same count: the services' limits follow from it.
     ///
     /// Kept short on purpose: iceoryx2's listener sockets live at `root + prefix + id`, and
     /// a Unix socket path has 108 bytes.
-    pub fn for_run(run: u64) -> Self {
+    pub fn for_run(run: u64, agents: usize) -> Self {
         let prefix = format!("dc{:012x}_", run & 0xffff_ffff_ffff);
         Self {
             root: format!("/tmp/dyncoop/{prefix}/"),
             prefix,
+            agents,
         }
+    }
+
+    /// Subscribers of one service: every agent's is heard by the other agents, the plant
+    /// and the launcher; the launcher's also by `launcher remove`; one spare (a second
+    /// reader, e.g. a test's).
+    pub fn max_subscribers(&self) -> usize {
+        self.agents + 3
     }
 
     /// The iceoryx2 configuration for this namespace.
@@ -60,18 +71,21 @@ impl RunNamespace {
         c.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(err("prefix"))?;
         c.global
             .set_root_path(&Path::new(self.root.as_bytes()).map_err(err("root path"))?);
+        // Every process of the run may open every service: the agents, the plant, the
+        // launcher, `launcher remove` and a spare.
+        let nodes = self.agents + 4;
         let ps = &mut c.defaults.publish_subscribe;
         ps.max_publishers = 2;
-        ps.max_subscribers = MAX_SUBSCRIBERS;
-        ps.max_nodes = 40;
+        ps.max_subscribers = self.max_subscribers();
+        ps.max_nodes = nodes;
         ps.subscriber_max_buffer_size = BUFFER;
         ps.subscriber_max_borrowed_samples = 4;
         ps.publisher_max_loaned_samples = 4;
         ps.publisher_history_size = 0;
         ps.publisher_allocation_strategy = AllocationStrategy::PowerOfTwo;
-        c.defaults.event.max_notifiers = 40;
+        c.defaults.event.max_notifiers = nodes;
         c.defaults.event.max_listeners = 2;
-        c.defaults.event.max_nodes = 40;
+        c.defaults.event.max_nodes = nodes;
         Ok(c)
     }
 
@@ -107,11 +121,13 @@ impl RunNamespace {
         });
     }
 
-    /// The namespace with this prefix (as found under `/tmp/dyncoop`).
+    /// The namespace with this prefix (as found under `/tmp/dyncoop`), for clean-up: its
+    /// agent count is unknown, and clean-up does not depend on it.
     pub fn from_prefix(prefix: &str) -> Self {
         Self {
             root: format!("/tmp/dyncoop/{prefix}/"),
             prefix: prefix.to_string(),
+            agents: 0,
         }
     }
 
@@ -163,16 +179,20 @@ impl RunNamespace {
     }
 }
 
-/// Subscribers per service. Every agent's service is heard by every other agent, the
-/// plant and the launcher, so a process run holds at most `MAX_SUBSCRIBERS − 1` agents.
-/// (Larger caps cost shared memory on every publisher; subscribing to neighbours only
-/// would lift the limit.)
-pub const MAX_SUBSCRIBERS: usize = 32;
+/// Most agents of a process run. Every agent hears every agent's service, so the shared
+/// memory of a run grows with the square of its agents (each subscriber has its own
+/// [`BUFFER`]); `launcher scale` measures runs of up to 64.
+pub const MAX_AGENTS: usize = 128;
 
-/// Messages a subscriber may hold before the oldest is overwritten. A peer is at most a few
-/// ADMM iterations ahead of a receiver (each iteration needs the receiver's reply), so a
-/// few messages are in flight per peer; this leaves two orders of magnitude of slack.
-const BUFFER: usize = 256;
+/// Messages a subscriber may hold per publisher before the oldest is overwritten. A
+/// neighbour is at most an ADMM iteration or two ahead of a receiver (each iteration needs
+/// the receiver's reply), so a few of its messages are in flight (a proposal per
+/// neighbour and a reply per iteration); 32 leaves an order of magnitude of slack. Agents
+/// farther away in the graph may run further ahead, and their messages may be overwritten:
+/// the receiver drops them unread anyway. The run's shared memory grows with it (each
+/// publisher holds `subscribers × BUFFER` samples): 256 made a chain of 16 satellites use
+/// 409 MB.
+const BUFFER: usize = 32;
 const INITIAL_SLICE: usize = 16 << 10;
 
 /// One process's endpoint.
@@ -370,14 +390,14 @@ mod tests {
     /// dyncoop namespace's (so its internal fall-backs never look for a config file).
     #[test]
     fn an_endpoint_installs_its_namespace_config_as_the_global_one_works() {
-        let ns = RunNamespace::for_run(0x00c0_f1f0 ^ u64::from(std::process::id()));
+        let ns = RunNamespace::for_run(0x00c0_f1f0 ^ u64::from(std::process::id()), 5);
         let ep = Endpoint::new(&ns, "config-check").unwrap();
         let global = Config::global_config();
         let prefix = String::from_utf8_lossy(global.global.prefix.as_bytes()).to_string();
         assert!(prefix.starts_with("dc"), "global prefix {prefix:?}");
         assert_eq!(
             global.defaults.publish_subscribe.max_subscribers,
-            MAX_SUBSCRIBERS
+            ns.max_subscribers()
         );
         drop(ep);
         ns.remove_all();
