@@ -290,7 +290,8 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     id: AgentId,
     run: u64,
 ) -> Result<(), AgentProcessError> {
-    let ns = RunNamespace::for_run(run, scenario.agents.len());
+    let ns = RunNamespace::for_run(run, scenario.agents.len())
+        .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
     ep.connect("launcher")?;

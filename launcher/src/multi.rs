@@ -37,13 +37,20 @@ fn bin_dir() -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
-fn spawn(dir: &Path, exe: &Path, args: &[String], log_name: &str) -> anyhow::Result<Child> {
+fn spawn(
+    dir: &Path,
+    exe: &Path,
+    args: &[String],
+    log_name: &str,
+    secret: &str,
+) -> anyhow::Result<Child> {
     if !exe.exists() {
         bail!("{} not found: build the workspace (cargo build --release) so the launcher finds its sibling binaries", exe.display());
     }
     let stderr = std::fs::File::create(dir.join(format!("{log_name}.stderr")))?;
     Command::new(exe)
         .args(args)
+        .env(dyncoop_protocol::ipc::SECRET_ENV, secret)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(stderr)
@@ -166,7 +173,24 @@ pub fn run_processes(
         dir.join("run.json"),
         serde_json::json!({ "run": run, "launcher_pid": std::process::id() }).to_string(),
     )?;
-    let ns = RunNamespace::for_run(run, s.agents.len());
+    // Only this user can read the folder (with the secret for `launcher remove`); the
+    // children get the secret in their environment.
+    let secret = dyncoop_protocol::ipc::new_secret().context("making the run's secret")?;
+    {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(dir.join("run.secret"))?;
+        std::io::Write::write_all(
+            &mut f,
+            dyncoop_protocol::ipc::secret_hex(&secret).as_bytes(),
+        )?;
+    }
+    let ns = RunNamespace::for_run(run, s.agents.len()).with_secret(secret);
     // Before any clean-up of dead nodes, which may reach iceoryx2's global configuration.
     ns.install_global_config();
     let stale = RunNamespace::clean_stale_runs();
@@ -361,6 +385,7 @@ fn supervise_inner(
 /// Start the plant and one process per agent; their pids go to `pids.json`.
 fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyhow::Result<()> {
     let (dir, run) = (ctx.dir, ctx.run);
+    let secret = dyncoop_protocol::ipc::secret_hex(&ctx.ns.secret);
     let bins = bin_dir()?;
     let scenario_path = dir.join("scenario.toml");
     children.insert(
@@ -377,6 +402,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
                 ctx.steps.to_string(),
             ],
             "plant",
+            &secret,
         )?,
     );
     for a in ctx.s.agent_ids() {
@@ -392,7 +418,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
         ];
         children.insert(
             agent_name(a),
-            spawn(dir, &bins.join("agent"), &args, &agent_name(a))?,
+            spawn(dir, &bins.join("agent"), &args, &agent_name(a), &secret)?,
         );
     }
     // For tools and tests that need to signal a process of the run.

@@ -20,7 +20,12 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
             run_dir.display()
         );
     }
-    let ns = RunNamespace::for_run(run, ids.len());
+    let secret_file = run_dir.join("run.secret");
+    let secret = std::fs::read_to_string(&secret_file)
+        .ok()
+        .and_then(|t| dyncoop_protocol::ipc::parse_secret(&t))
+        .with_context(|| format!("{} is missing or malformed", secret_file.display()))?;
+    let ns = RunNamespace::for_run(run, ids.len()).with_secret(secret);
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
     ep.connect("launcher")?;

@@ -446,11 +446,12 @@ fn forty_agents_as_processes_works() {
     );
 }
 
-/// A local process that finds the run's services and speaks on them in others' names:
-/// a second publisher on the plant's service sends malformed measurements and an
-/// actuation in agent 1's name; one on agent 2's service sends Shutdown to everyone and a
-/// one-input actuation. Everything it sends is dropped, and the run's trajectories are
-/// bit-identical to an undisturbed run.
+/// A local process that finds the run's services and speaks on them in others' names.
+/// Knowing the run's secret (the same user can read `run.secret`), a second publisher on
+/// the plant's service sends malformed measurements and an actuation in agent 1's name;
+/// one on agent 2's service sends Shutdown to everyone and a one-input actuation. Without
+/// the secret, one on the launcher's service sends Shutdown. Everything it sends is
+/// dropped, and the run's trajectories are bit-identical to an undisturbed run.
 #[test]
 fn hostile_messages_are_dropped_works() {
     use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
@@ -464,13 +465,19 @@ fn hostile_messages_are_dropped_works() {
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     let run_id = run_json["run"].as_u64().unwrap();
     let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
-    let ns = RunNamespace::for_run(run_id, agents.len());
+    let secret = std::fs::read_to_string(out.join("run.secret")).unwrap();
+    let secret = dyncoop_protocol::ipc::parse_secret(&secret).unwrap();
+    let stranger = RunNamespace::for_run(run_id, agents.len());
+    let ns = stranger.clone().with_secret(secret);
     let mut fake_plant = Endpoint::new(&ns, "plant").unwrap();
     let mut fake_agent = Endpoint::new(&ns, "agent-2").unwrap();
+    let mut fake_launcher = Endpoint::new(&stranger, "launcher").unwrap();
     for a in agents {
         fake_plant.connect(a).unwrap();
         fake_agent.connect(a).unwrap();
+        fake_launcher.connect(a).unwrap();
     }
+    fake_launcher.connect("plant").unwrap();
     fake_plant.connect("plant").unwrap();
     fake_agent.connect("plant").unwrap();
     let act = |input: Vec<f64>| Actuation {
@@ -505,6 +512,10 @@ fn hostile_messages_are_dropped_works() {
                 .unwrap();
             let one = Message::control(run_id, 2, 0, step, Payload::Actuation(act(vec![0.1])));
             fake_agent.send(&one, &["plant"]).unwrap();
+            let mut all = agents.to_vec();
+            all.push("plant");
+            let stop = Message::control(run_id, 0, 0, step, Payload::Control(Control::Shutdown));
+            fake_launcher.send(&stop, &all).unwrap();
             sent += 1;
         }
         std::thread::sleep(Duration::from_millis(5));

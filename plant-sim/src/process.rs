@@ -80,7 +80,8 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     dir: &Path,
     steps: u32,
 ) -> Result<u32, PlantProcessError> {
-    let ns = RunNamespace::for_run(run, scenario.agents.len());
+    let ns = RunNamespace::for_run(run, scenario.agents.len())
+        .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
     let mut ep = Endpoint::new(&ns, "plant")?;
     ep.connect("launcher")?;
     let ids = scenario.agent_ids();

@@ -41,6 +41,54 @@ pub struct RunNamespace {
     pub root: String,
     /// Agents of the run: iceoryx2's per-service limits are derived from it.
     pub agents: usize,
+    /// The run's secret: every message carries it, and a message without it is dropped.
+    pub secret: Secret,
+}
+
+/// 128 random bits the launcher makes per run and hands to its children in the
+/// environment ([`SECRET_ENV`], not the command line, which every local user can read);
+/// `launcher remove` reads it from the run folder's owner-only `run.secret`.
+pub type Secret = [u8; 16];
+
+/// The environment variable that hands a run's secret to its processes (hex).
+pub const SECRET_ENV: &str = "DYNCOOP_RUN_SECRET";
+
+/// A new secret from the operating system's random source.
+pub fn new_secret() -> std::io::Result<Secret> {
+    use std::io::Read;
+    let mut s = [0u8; 16];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut s)?;
+    Ok(s)
+}
+
+/// The secret as 32 hex digits.
+pub fn secret_hex(s: &Secret) -> String {
+    s.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The secret from 32 hex digits.
+pub fn parse_secret(hex: &str) -> Option<Secret> {
+    let hex = hex.trim();
+    if hex.len() != 32 || !hex.is_ascii() {
+        return None;
+    }
+    let mut s = [0u8; 16];
+    for (k, b) in s.iter_mut().enumerate() {
+        *b = u8::from_str_radix(&hex[2 * k..2 * k + 2], 16).ok()?;
+    }
+    Some(s)
+}
+
+/// The secret handed over in [`SECRET_ENV`] (the processes the launcher starts).
+pub fn secret_from_env() -> Result<Secret, IpcError> {
+    let v = std::env::var(SECRET_ENV).map_err(|e| IpcError {
+        what: "run secret",
+        detail: format!("{SECRET_ENV}: {e} (agents and plants are started by `launcher run`)"),
+    })?;
+    parse_secret(&v).ok_or_else(|| IpcError {
+        what: "run secret",
+        detail: format!("{SECRET_ENV} is not 32 hex digits"),
+    })
 }
 
 impl RunNamespace {
@@ -55,14 +103,21 @@ impl RunNamespace {
             root: format!("/tmp/dyncoop/{prefix}/"),
             prefix,
             agents,
+            secret: [0; 16],
         }
     }
 
+    /// The same namespace with the run's secret.
+    pub fn with_secret(mut self, secret: Secret) -> Self {
+        self.secret = secret;
+        self
+    }
+
     /// Subscribers of one service: every agent's is heard by the other agents, the plant
-    /// and the launcher; the launcher's also by `launcher remove`; one spare (a second
-    /// reader, e.g. a test's).
+    /// and the launcher; the launcher's also by `launcher remove`; and spares for tools
+    /// and tests that open further endpoints (the hostile-message test opens three).
     pub fn max_subscribers(&self) -> usize {
-        self.agents + 3
+        self.agents + 5
     }
 
     /// The iceoryx2 configuration for this namespace.
@@ -72,8 +127,8 @@ impl RunNamespace {
         c.global
             .set_root_path(&Path::new(self.root.as_bytes()).map_err(err("root path"))?);
         // Every process of the run may open every service: the agents, the plant, the
-        // launcher, `launcher remove` and a spare.
-        let nodes = self.agents + 4;
+        // launcher, `launcher remove` and spares (as for the subscribers).
+        let nodes = self.agents + 8;
         let ps = &mut c.defaults.publish_subscribe;
         ps.max_publishers = 2;
         ps.max_subscribers = self.max_subscribers();
@@ -106,6 +161,14 @@ impl RunNamespace {
                 .and_then(|c| toml::to_string(&c).map_err(|e| e.to_string()))
                 .and_then(|text| {
                     std::fs::create_dir_all(&self.root)
+                        .and_then(|()| {
+                            use std::os::unix::fs::PermissionsExt;
+                            // Owner-only: the run's iceoryx2 files are this user's.
+                            std::fs::set_permissions(
+                                &self.root,
+                                std::fs::Permissions::from_mode(0o700),
+                            )
+                        })
                         .and_then(|()| std::fs::write(&path, text))
                         .map_err(|e| e.to_string())
                 });
@@ -128,6 +191,7 @@ impl RunNamespace {
             root: format!("/tmp/dyncoop/{prefix}/"),
             prefix: prefix.to_string(),
             agents: 0,
+            secret: [0; 16],
         }
     }
 
@@ -203,6 +267,8 @@ pub struct Endpoint {
     listener: Listener<ipc::Service>,
     subscribers: BTreeMap<String, Subscriber<ipc::Service, [u8], ()>>,
     notifiers: BTreeMap<String, Notifier<ipc::Service>>,
+    /// Prefixed to every message sent, required of every message received.
+    secret: Secret,
     /// Bytes sent and received, for the traffic log.
     pub bytes_sent: u64,
 }
@@ -242,6 +308,7 @@ impl Endpoint {
             listener,
             subscribers: BTreeMap::new(),
             notifiers: BTreeMap::new(),
+            secret: ns.secret,
             bytes_sent: 0,
         })
     }
@@ -281,7 +348,8 @@ impl Endpoint {
 
     /// Publish `msg` once and wake the endpoints in `wake`. Returns the encoded size.
     pub fn send(&mut self, msg: &Message, wake: &[&str]) -> Result<usize, IpcError> {
-        let bytes = encode(msg);
+        let mut bytes = self.secret.to_vec();
+        bytes.extend_from_slice(&encode(msg));
         let sample = self
             .publisher
             .loan_slice_uninit(bytes.len())
@@ -313,7 +381,11 @@ impl Endpoint {
                 match sub.receive() {
                     Ok(Some(sample)) => {
                         let p = sample.payload();
-                        out.push((peer.clone(), p.len(), decode(p)));
+                        let m = match p.split_at_checked(self.secret.len()) {
+                            Some((s, body)) if s == self.secret => decode(body),
+                            _ => Err(crate::DecodeError::Unauthenticated),
+                        };
+                        out.push((peer.clone(), p.len(), m));
                     }
                     Ok(None) => break,
                     Err(e) => {

@@ -320,6 +320,9 @@ pub enum DecodeError {
     /// Bytes left after the message.
     #[error("{0} trailing bytes after the message")]
     Trailing(usize),
+    /// Without the run's secret (sent by a process the launcher did not start).
+    #[error("without the run's secret")]
+    Unauthenticated,
 }
 
 fn config() -> impl bincode::config::Config {
