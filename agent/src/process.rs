@@ -36,7 +36,15 @@ pub struct IpcTransport {
     /// When this agent last published anything: the launcher hears every message on the
     /// agent's service and takes half a deadline of silence for a hang.
     last_sent: Instant,
+    /// Until when waits are short: a neighbour just subscribed to hands over what it sent
+    /// before (its history) when it next wakes, without waking us.
+    fresh_until: Instant,
 }
+
+/// Wait slice while a new neighbour's history may be on its way.
+const FRESH_SLICE: Duration = Duration::from_millis(5);
+/// How long after subscribing to a new neighbour waits use [`FRESH_SLICE`].
+const FRESH_FOR: Duration = Duration::from_secs(2);
 
 /// Whether `c` must interrupt the solve of step `in_progress`.
 fn interrupts(c: &Control, in_progress: Option<u32>) -> bool {
@@ -73,6 +81,7 @@ impl IpcTransport {
             epoch: 0,
             neighbours: Default::default(),
             last_sent: Instant::now(),
+            fresh_until: Instant::now(),
         }
     }
 
@@ -136,8 +145,8 @@ impl IpcTransport {
             if matches!(kind, Kind::Actuation | Kind::Lifecycle) {
                 continue;
             }
-            // Every agent's messages reach every agent (all are subscribed, so that a new
-            // neighbour after a removal is heard from its first message on). Keep what is
+            // A neighbour's messages to its other neighbours reach us too, and after a
+            // topology change its history holds messages of the old epoch. Keep what is
             // for us: from a neighbour, or from a later epoch we have not adopted yet.
             let h = &m.header;
             let data_plane = matches!(kind, Kind::Proposal | Kind::Consensus | Kind::Plan);
@@ -178,12 +187,26 @@ impl IpcTransport {
     }
 
     /// Forget buffered data-plane messages (after a topology change: they belong to the old
-    /// epoch) and adopt the new epoch's neighbours.
-    pub fn set_topology(&mut self, epoch: u32, neighbours: &[AgentId]) {
+    /// epoch) and adopt the new epoch's neighbours: hear the new ones (and wake them, so
+    /// that they hand over what they already sent), stop hearing the departed.
+    pub fn set_topology(&mut self, epoch: u32, neighbours: &[AgentId]) -> Result<(), IpcError> {
+        let new: std::collections::BTreeSet<AgentId> = neighbours.iter().copied().collect();
+        for gone in self.neighbours.difference(&new) {
+            self.ep.disconnect(&agent_name(*gone));
+        }
+        for &j in &new {
+            let name = agent_name(j);
+            if !self.ep.is_connected(&name) {
+                self.ep.connect(&name)?;
+                self.ep.wake(&name);
+                self.fresh_until = Instant::now() + FRESH_FOR;
+            }
+        }
         self.epoch = epoch;
-        self.neighbours = neighbours.iter().copied().collect();
+        self.neighbours = new;
         self.pending.retain(|k, _| k.epoch >= epoch);
         self.last_broadcast = None;
+        Ok(())
     }
 
     /// Forget buffered data-plane messages of finished steps.
@@ -233,7 +256,12 @@ impl Transport for IpcTransport {
                 return Ok(m);
             }
             self.keep_alive();
-            let slice = (Instant::now() + self.alive_every()).min(until);
+            let every = if Instant::now() < self.fresh_until {
+                FRESH_SLICE
+            } else {
+                self.alive_every()
+            };
+            let slice = (Instant::now() + every).min(until);
             if !self.ep.wait_until(slice) && Instant::now() >= until {
                 self.pump();
                 if let Some(m) = self.pending.remove(&key) {
@@ -295,16 +323,14 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
     ep.connect("launcher")?;
-    // Connect to every agent up front: after a removal new neighbours appear, and a
-    // subscription made then could miss their first messages.
-    for other in scenario.agent_ids().into_iter().filter(|&a| a != id) {
-        ep.connect(&agent_name(other))?;
-    }
+    // The neighbours are heard from `set_topology` on (and new ones after topology
+    // changes): an agent hears only its neighbours, so its traffic does not grow with
+    // the team.
     let alive = scenario.agent_ids().into_iter().collect();
     let mut solver = setup.solver(id, run, &scenario.topology(&alive));
     let deadline = Duration::from_secs_f64(scenario.runtime.deadline_s);
     let mut tr = IpcTransport::new(ep, id, run, deadline);
-    tr.set_topology(0, &solver.layout().neighbours());
+    tr.set_topology(0, &solver.layout().neighbours())?;
     let hello =
         |step: u32, epoch: u32, payload: Payload| Message::control(run, id, epoch, step, payload);
     tr.send_to(&hello(0, 0, Payload::Ready), &["launcher"])?;
@@ -398,7 +424,7 @@ fn adopt<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         if !setup.switch(solver, epoch, phase) {
             return Err(AgentProcessError::UnknownPhase(phase));
         }
-        tr.set_topology(epoch, &solver.layout().neighbours());
+        tr.set_topology(epoch, &solver.layout().neighbours())?;
         tracing::info!(agent = solver.id(), epoch, phase, "switched task");
         if let Some((step, x, _)) = current.clone() {
             *current = Some((step, x, solver.snapshot()));
@@ -429,7 +455,7 @@ fn adopt<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         solver.restore(state.clone());
     }
     solver.set_topology(epoch, &neighbours);
-    tr.set_topology(epoch, &solver.layout().neighbours());
+    tr.set_topology(epoch, &solver.layout().neighbours())?;
     tracing::info!(agent = id, epoch, cause = %cause, "new topology");
     if let Some((step, x, _)) = current.clone() {
         *current = Some((step, x, solver.snapshot()));

@@ -11,6 +11,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -136,7 +137,7 @@ impl RunNamespace {
         ps.subscriber_max_buffer_size = BUFFER;
         ps.subscriber_max_borrowed_samples = 4;
         ps.publisher_max_loaned_samples = 4;
-        ps.publisher_history_size = 0;
+        ps.publisher_history_size = HISTORY;
         ps.publisher_allocation_strategy = AllocationStrategy::PowerOfTwo;
         c.defaults.event.max_notifiers = nodes;
         c.defaults.event.max_listeners = 2;
@@ -257,6 +258,13 @@ pub const MAX_AGENTS: usize = 128;
 /// publisher holds `subscribers × BUFFER` samples): 256 made a chain of 16 satellites use
 /// 409 MB.
 const BUFFER: usize = 32;
+
+/// Messages a publisher keeps for subscribers that connect later. An agent subscribes to
+/// a new neighbour only when the topology makes it one, and that neighbour may have sent
+/// its first messages of the new epoch (its plan) before: they arrive from this history.
+/// A neighbour sends at most its plan and a few keep-alives before it needs the newcomer's
+/// plan, so a few messages suffice.
+const HISTORY: usize = 8;
 const INITIAL_SLICE: usize = 16 << 10;
 
 /// One process's endpoint.
@@ -366,6 +374,17 @@ impl Endpoint {
         Ok(bytes.len())
     }
 
+    /// Stop hearing `peer` (a neighbour no longer).
+    pub fn disconnect(&mut self, peer: &str) {
+        self.subscribers.remove(peer);
+        self.notifiers.remove(peer);
+    }
+
+    /// Whether `peer` is heard.
+    pub fn is_connected(&self, peer: &str) -> bool {
+        self.subscribers.contains_key(peer)
+    }
+
     /// Wake `peer` without a message.
     pub fn wake(&self, peer: &str) {
         if let Some(n) = self.notifiers.get(peer) {
@@ -400,6 +419,9 @@ impl Endpoint {
 
     /// Block until woken or `timeout` passes (no busy waiting). Returns whether woken.
     pub fn wait(&self, timeout: Duration) -> bool {
+        // Hand the history to subscribers that connected since the last message (a new
+        // neighbour waiting for our plan wakes us right after it connects).
+        let _ = self.publisher.update_connections();
         let mut woken = false;
         match self.listener.timed_wait(|_| woken = true, timeout) {
             Ok(_) => {}
