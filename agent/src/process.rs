@@ -36,6 +36,8 @@ pub struct IpcTransport {
     /// When this agent last published anything: the launcher hears every message on the
     /// agent's service and takes half a deadline of silence for a hang.
     last_sent: Instant,
+    /// Messages dropped, per sender (reported with the next actuation).
+    pub dropped: dyncoop_protocol::ipc::DropCounter,
     /// Until when waits are short: a neighbour just subscribed to hands over what it sent
     /// before (its history) when it next wakes, without waking us.
     fresh_until: Instant,
@@ -82,6 +84,7 @@ impl IpcTransport {
             neighbours: Default::default(),
             last_sent: Instant::now(),
             fresh_until: Instant::now(),
+            dropped: Default::default(),
         }
     }
 
@@ -114,12 +117,13 @@ impl IpcTransport {
             let m = match m {
                 Ok(m) => m,
                 Err(e) => {
-                    tracing::warn!(from = %peer, error = %e, "dropping a malformed message");
+                    self.dropped.drop(&peer, &e.to_string());
                     continue;
                 }
             };
             if m.header.run != self.run {
-                tracing::warn!(from = %peer, run = m.header.run, "dropping a message of another run");
+                self.dropped
+                    .drop(&peer, &format!("of another run ({})", m.header.run));
                 continue;
             }
             let kind = m.payload.kind();
@@ -134,7 +138,11 @@ impl IpcTransport {
                 _ => true,
             };
             if !rightful {
-                tracing::warn!(from = %peer, kind = ?kind, sender = m.header.sender, "dropping a message from a sender that may not send it");
+                let why = format!(
+                    "a {kind:?} naming agent {}, which this service may not send",
+                    m.header.sender
+                );
+                self.dropped.drop(&peer, &why);
                 continue;
             }
             if let Payload::Proposal(p) = &m.payload {
@@ -318,7 +326,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     id: AgentId,
     run: u64,
 ) -> Result<(), AgentProcessError> {
-    let ns = RunNamespace::for_run(run, scenario.agents.len())
+    let ns = RunNamespace::for_scenario(run, scenario)
         .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
@@ -338,6 +346,9 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     let mut current: Option<(u32, SVector<f64, NX>, SolverState)> = None;
     let mut started = false;
     let mut deferred: Vec<Control> = Vec::new();
+    // The step of a measurement put back until its epoch's control arrives: controls for
+    // later steps wait for it, as they wait for a step under way.
+    let mut awaiting: Option<u32> = None;
     let parent = dyncoop_protocol::ipc::ParentWatch::new();
     loop {
         tr.pump();
@@ -349,7 +360,8 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
                     started = true;
                 }
                 Control::Topology { from_step, .. } | Control::SwitchTask { from_step, .. } => {
-                    if current.as_ref().is_some_and(|(s, _, _)| from_step > s) {
+                    let step = current.as_ref().map(|(s, _, _)| *s).or(awaiting);
+                    if step.is_some_and(|s| *from_step > s) {
                         deferred.push(c);
                     } else if !adopt(setup, &mut solver, &mut tr, c, &mut current, &hello)? {
                         return Ok(());
@@ -371,19 +383,18 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
             }
             if h.epoch > solver.epoch() {
                 // The topology message was sent before this measurement; it is on its way.
+                awaiting = Some(h.step);
                 tr.measurements.push_front((h, m));
                 tr.wait(Duration::from_millis(100));
                 continue;
             }
+            awaiting = None;
             let Some((_, xs)) = m.states.iter().find(|(a, _)| *a == id) else {
                 continue;
             };
             if xs.len() != NX || xs.iter().any(|v| !v.is_finite()) {
-                tracing::warn!(
-                    step = h.step,
-                    states = xs.len(),
-                    "dropping a measurement that is not {NX} finite states"
-                );
+                let why = format!("a measurement of {} states, not {NX} finite ones", xs.len());
+                tr.dropped.drop("plant", &why);
                 continue;
             }
             let x = setup
@@ -474,9 +485,11 @@ fn solve<M: Model<NX, NU>, const NX: usize, const NU: usize>(
 ) -> Result<(), AgentProcessError> {
     match solver.step(step, x, tr) {
         Ok(r) => {
+            let mut stats = r.stats();
+            stats.dropped = tr.dropped.take();
             let act = Actuation {
                 input: solver.input_to_si(&r.u0),
-                stats: r.stats(),
+                stats,
             };
             tr.send_to(
                 &hello(step, solver.epoch(), Payload::Actuation(act)),

@@ -103,6 +103,7 @@ impl StepReport {
             qp_time: self.qp_time,
             linearize_time: self.linearize_time,
             task_parameters: self.task_parameters.clone(),
+            dropped: Default::default(),
         }
     }
 }

@@ -190,7 +190,7 @@ pub fn run_processes(
             dyncoop_protocol::ipc::secret_hex(&secret).as_bytes(),
         )?;
     }
-    let ns = RunNamespace::for_run(run, s.agents.len()).with_secret(secret);
+    let ns = RunNamespace::for_scenario(run, s).with_secret(secret);
     // Before any clean-up of dead nodes, which may reach iceoryx2's global configuration.
     ns.install_global_config();
     let stale = RunNamespace::clean_stale_runs();
@@ -218,6 +218,11 @@ pub fn run_processes(
         .iter()
         .map(|r| r.qp_backend_fallbacks as u64)
         .sum();
+    for r in &summary.per_step {
+        for (sender, n) in &r.dropped_messages {
+            *summary.dropped_messages.entry(sender.clone()).or_default() += n;
+        }
+    }
     crate::finish_run(s, &dir, &mut summary, &outcome)?;
     outcome.map(|()| (summary, dir))
 }
@@ -507,13 +512,17 @@ impl Supervisor<'_, '_> {
             requests: Vec::new(),
         };
         for (peer, _, m) in self.l.ep.drain() {
+            let Ok(m) = m else { continue };
+            // A sign of life only from the agent itself: a message of this run (so with
+            // its secret) naming the service's agent. A stranger's cannot keep a hung
+            // agent alive.
             if let Some(id) = peer
                 .strip_prefix("agent-")
                 .and_then(|v| v.parse::<AgentId>().ok())
+                .filter(|&id| m.header.run == self.ctx.run && m.header.sender == id)
             {
                 self.last_heard.insert(id, Instant::now());
             }
-            let Ok(m) = m else { continue };
             match m.payload {
                 Payload::Measurement(_) if peer == "plant" => {
                     if m.header.step > self.latest {

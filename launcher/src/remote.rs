@@ -25,7 +25,7 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
         .ok()
         .and_then(|t| dyncoop_protocol::ipc::parse_secret(&t))
         .with_context(|| format!("{} is missing or malformed", secret_file.display()))?;
-    let ns = RunNamespace::for_run(run, ids.len()).with_secret(secret);
+    let ns = RunNamespace::for_scenario(run, &scenario).with_secret(secret);
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
     ep.connect("launcher")?;

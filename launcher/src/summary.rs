@@ -47,6 +47,8 @@ pub struct Summary {
     pub qp_fallbacks: u64,
     /// Total QPs the fast backend could not solve and Clarabel solved instead.
     pub qp_backend_fallbacks: u64,
+    /// Messages the agents and the plant dropped, per sending service (process runs).
+    pub dropped_messages: std::collections::BTreeMap<String, u64>,
     /// Why the run ended early, if it did.
     pub error: Option<String>,
     /// Events.
@@ -68,6 +70,7 @@ impl Summary {
             wall_time_s: 0.0,
             qp_fallbacks: 0,
             qp_backend_fallbacks: 0,
+            dropped_messages: Default::default(),
             error: None,
             events: Vec::new(),
             failures: Vec::new(),

@@ -76,6 +76,7 @@ fn summary_reference_documents_every_field_works() {
         linearize_time_s: 0.0,
         wait_time_s: 0.0,
         task_parameters: [(1, vec![2.0, 0.0, 0.0, 0.0])].into(),
+        dropped_messages: [("agent-2".to_string(), 3)].into(),
     };
     let s = Summary {
         scenario: "x".into(),
@@ -85,6 +86,7 @@ fn summary_reference_documents_every_field_works() {
         wall_time_s: 0.0,
         qp_fallbacks: 0,
         qp_backend_fallbacks: 0,
+        dropped_messages: [("agent-2".to_string(), 3)].into(),
         error: None,
         events: vec![EventRecord {
             step: 1,

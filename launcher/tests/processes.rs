@@ -467,7 +467,8 @@ fn hostile_messages_are_dropped_works() {
     let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
     let secret = std::fs::read_to_string(out.join("run.secret")).unwrap();
     let secret = dyncoop_protocol::ipc::parse_secret(&secret).unwrap();
-    let stranger = RunNamespace::for_run(run_id, agents.len());
+    let stranger =
+        RunNamespace::for_scenario(run_id, &dyncoop_protocol::Scenario::load(&file).unwrap());
     let ns = stranger.clone().with_secret(secret);
     let mut fake_plant = Endpoint::new(&ns, "plant").unwrap();
     let mut fake_agent = Endpoint::new(&ns, "agent-2").unwrap();
@@ -522,7 +523,15 @@ fn hostile_messages_are_dropped_works() {
     }
     assert!(sent > 10, "the attack ran only {sent} rounds");
     assert!(wait(child, "attacked run").success());
-    assert_eq!(summary(&out)["steps_done"], 30, "{}", summary(&out));
+    let s = summary(&out);
+    assert_eq!(s["steps_done"], 30, "{s}");
+    // Counted per sending service: the forged measurements and actuation on the plant's,
+    // the Shutdowns and short actuation on agent 2's, the secret-less Shutdowns on the
+    // launcher's.
+    for service in ["plant", "agent-2", "launcher"] {
+        let n = s["dropped_messages"][service].as_u64().unwrap_or(0);
+        assert!(n >= sent, "{service}: {n} dropped of {sent} rounds: {s}");
+    }
     assert!(
         std::fs::read(dir.join("clean/trajectories.csv")).unwrap()
             == std::fs::read(out.join("trajectories.csv")).unwrap(),

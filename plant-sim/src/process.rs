@@ -51,6 +51,8 @@ struct State {
     pending: VecDeque<Control>,
     /// Steps whose scripted topology change has been applied.
     scripted_done: BTreeSet<u32>,
+    /// Messages the plant dropped, per sender.
+    dropped: dyncoop_protocol::ipc::DropCounter,
 }
 
 /// Run the plant of `scenario` for `steps` steps, recording into `dir`. Returns the steps done.
@@ -80,7 +82,7 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     dir: &Path,
     steps: u32,
 ) -> Result<u32, PlantProcessError> {
-    let ns = RunNamespace::for_run(run, scenario.agents.len())
+    let ns = RunNamespace::for_scenario(run, scenario)
         .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
     let mut ep = Endpoint::new(&ns, "plant")?;
     ep.connect("launcher")?;
@@ -99,6 +101,7 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             live: ids.iter().copied().collect(),
             pending: VecDeque::new(),
             scripted_done: BTreeSet::new(),
+            dropped: Default::default(),
         },
         plant,
         csv,
@@ -280,9 +283,12 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> PlantRun<'_, M, NX, 
                 )
             })
             .collect();
-        let rec = self
-            .plant
-            .record(t, wall, &inputs, &mut self.csv, &self.scenario.constraints)?;
+        let mut rec =
+            self.plant
+                .record(t, wall, &inputs, &mut self.csv, &self.scenario.constraints)?;
+        for (sender, n) in self.st.dropped.take() {
+            *rec.dropped_messages.entry(sender).or_default() += n;
+        }
         writeln!(
             self.jsonl,
             "{}",
@@ -308,7 +314,7 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         let m = match m {
             Ok(m) => m,
             Err(e) => {
-                tracing::warn!(from = %peer, error = %e, "dropping a malformed message");
+                st.dropped.drop(&peer, &e.to_string());
                 continue;
             }
         };
@@ -321,16 +327,22 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                     && st.live.contains(&m.header.sender) =>
             {
                 if peer != agent_name(m.header.sender) {
-                    tracing::warn!(from = %peer, sender = m.header.sender, "dropping an actuation sent in another agent's name");
+                    let why = format!("an actuation in agent {}'s name", m.header.sender);
+                    st.dropped.drop(&peer, &why);
                 } else if a.input.len() != NU || a.input.iter().any(|v| !v.is_finite()) {
-                    tracing::warn!(from = %peer, inputs = a.input.len(), "dropping an actuation that is not {NU} finite inputs");
+                    let why = format!(
+                        "an actuation of {} inputs, not {NU} finite ones",
+                        a.input.len()
+                    );
+                    st.dropped.drop(&peer, &why);
                 } else {
                     got.insert(m.header.sender, (m.header.epoch, a));
                 }
             }
             // Control only from the launcher.
             Payload::Control(_) if peer != "launcher" => {
-                tracing::warn!(from = %peer, "dropping a control message not from the launcher");
+                st.dropped
+                    .drop(&peer, "a control message not from the launcher");
             }
             Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
             Payload::Control(c @ (Control::Topology { .. } | Control::SwitchTask { .. })) => {

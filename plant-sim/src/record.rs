@@ -70,6 +70,9 @@ pub struct StepRecord {
     /// Each agent's task parameters at its solution (tasks that have them).
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub task_parameters: std::collections::BTreeMap<AgentId, Vec<f64>>,
+    /// Messages the agents and the plant dropped during the step, per sending service.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub dropped_messages: std::collections::BTreeMap<String, u64>,
 }
 
 /// What one agent contributed to a step: state and applied input (SI) and its solver figures.
@@ -96,6 +99,9 @@ pub fn record_step(
         ..Default::default()
     };
     for (id, a) in agents {
+        for (sender, n) in &a.stats.dropped {
+            *rec.dropped_messages.entry(sender.clone()).or_default() += n;
+        }
         if !a.stats.task_parameters.is_empty() {
             rec.task_parameters
                 .insert(*id, a.stats.task_parameters.clone());

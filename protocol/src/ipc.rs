@@ -44,6 +44,15 @@ pub struct RunNamespace {
     pub agents: usize,
     /// The run's secret: every message carries it, and a message without it is dropped.
     pub secret: Secret,
+    /// Messages a subscriber holds per publisher ([`buffer_for`]).
+    pub buffer: usize,
+}
+
+/// The subscriber buffer for agents with up to `degree` neighbours: a neighbour that is an
+/// iteration ahead has sent a proposal to each of its neighbours and a reply (all of them
+/// reach every subscriber), twice over for slack, plus the history; at least [`BUFFER`].
+pub fn buffer_for(degree: usize) -> usize {
+    BUFFER.max(2 * (degree + 1) + HISTORY)
 }
 
 /// 128 random bits the launcher makes per run and hands to its children in the
@@ -105,7 +114,16 @@ impl RunNamespace {
             prefix,
             agents,
             secret: [0; 16],
+            buffer: BUFFER,
         }
+    }
+
+    /// The namespace of run `run` of scenario `s` (its agent count and the buffer for its
+    /// largest degree), as every process of the run makes it.
+    pub fn for_scenario(run: u64, s: &crate::Scenario) -> Self {
+        let mut ns = Self::for_run(run, s.agents.len());
+        ns.buffer = buffer_for(s.max_degree());
+        ns
     }
 
     /// The same namespace with the run's secret.
@@ -134,7 +152,7 @@ impl RunNamespace {
         ps.max_publishers = 2;
         ps.max_subscribers = self.max_subscribers();
         ps.max_nodes = nodes;
-        ps.subscriber_max_buffer_size = BUFFER;
+        ps.subscriber_max_buffer_size = self.buffer;
         ps.subscriber_max_borrowed_samples = 4;
         ps.publisher_max_loaned_samples = 4;
         ps.publisher_history_size = HISTORY;
@@ -161,16 +179,12 @@ impl RunNamespace {
                 .map_err(|e| e.to_string())
                 .and_then(|c| toml::to_string(&c).map_err(|e| e.to_string()))
                 .and_then(|text| {
-                    std::fs::create_dir_all(&self.root)
-                        .and_then(|()| {
-                            use std::os::unix::fs::PermissionsExt;
-                            // Owner-only: the run's iceoryx2 files are this user's.
-                            std::fs::set_permissions(
-                                &self.root,
-                                std::fs::Permissions::from_mode(0o700),
-                            )
-                        })
-                        .and_then(|()| std::fs::write(&path, text))
+                    // Written whole and renamed into place: every process of the run writes
+                    // it, and none may read another's half-written file.
+                    let tmp = format!("{path}.{}", std::process::id());
+                    self.private_root()
+                        .and_then(|()| std::fs::write(&tmp, text))
+                        .and_then(|()| std::fs::rename(&tmp, &path))
                         .map_err(|e| e.to_string())
                 });
             let installed = written.and_then(|()| {
@@ -185,6 +199,14 @@ impl RunNamespace {
         });
     }
 
+    /// Create the namespace's root folder owner-only (iceoryx2 would make it readable by
+    /// others), or make it so.
+    pub fn private_root(&self) -> std::io::Result<()> {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::create_dir_all(&self.root)?;
+        std::fs::set_permissions(&self.root, std::fs::Permissions::from_mode(0o700))
+    }
+
     /// The namespace with this prefix (as found under `/tmp/dyncoop`), for clean-up: its
     /// agent count is unknown, and clean-up does not depend on it.
     pub fn from_prefix(prefix: &str) -> Self {
@@ -193,6 +215,7 @@ impl RunNamespace {
             prefix: prefix.to_string(),
             agents: 0,
             secret: [0; 16],
+            buffer: BUFFER,
         }
     }
 
@@ -267,6 +290,31 @@ const BUFFER: usize = 32;
 const HISTORY: usize = 8;
 const INITIAL_SLICE: usize = 16 << 10;
 
+/// Messages a process dropped (malformed, without the secret, from a sender that may not
+/// send them, of the wrong shape), per sender. Each sender is logged once, with the
+/// reason of its first dropped message, so that a flood does not flood the log; the counts
+/// go to `summary.json` (`per_step.dropped_messages`).
+#[derive(Debug, Default)]
+pub struct DropCounter {
+    counts: BTreeMap<String, u64>,
+    logged: std::collections::BTreeSet<String>,
+}
+
+impl DropCounter {
+    /// Count a message from `sender` dropped for `reason`.
+    pub fn drop(&mut self, sender: &str, reason: &str) {
+        *self.counts.entry(sender.to_string()).or_default() += 1;
+        if self.logged.insert(sender.to_string()) {
+            tracing::warn!(from = %sender, reason, "dropping messages from this sender (logged once per sender; counted in summary.json)");
+        }
+    }
+
+    /// The counts since the last call.
+    pub fn take(&mut self) -> BTreeMap<String, u64> {
+        std::mem::take(&mut self.counts)
+    }
+}
+
 /// One process's endpoint.
 pub struct Endpoint {
     name: String,
@@ -277,6 +325,8 @@ pub struct Endpoint {
     notifiers: BTreeMap<String, Notifier<ipc::Service>>,
     /// Prefixed to every message sent, required of every message received.
     secret: Secret,
+    /// Subscriber buffer size.
+    buffer: usize,
     /// Bytes sent and received, for the traffic log.
     pub bytes_sent: u64,
 }
@@ -285,6 +335,8 @@ impl Endpoint {
     /// Create the endpoint `name` (e.g. `agent-3`, `plant`, `launcher`) in `ns`.
     pub fn new(ns: &RunNamespace, name: &str) -> Result<Self, IpcError> {
         ns.install_global_config();
+        // Also after a clean-up removed the folder that the configuration went into.
+        ns.private_root().map_err(err("namespace folder"))?;
         let c = ns.config()?;
         let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(err("node name"))?)
@@ -317,6 +369,7 @@ impl Endpoint {
             subscribers: BTreeMap::new(),
             notifiers: BTreeMap::new(),
             secret: ns.secret,
+            buffer: ns.buffer,
             bytes_sent: 0,
         })
     }
@@ -339,7 +392,7 @@ impl Endpoint {
             .map_err(err("peer data service"))?;
         let sub = data
             .subscriber_builder()
-            .buffer_size(BUFFER)
+            .buffer_size(self.buffer)
             .create()
             .map_err(err("subscriber"))?;
         let ev = self

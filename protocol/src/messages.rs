@@ -98,6 +98,8 @@ pub struct StepStats {
     /// The task's own decision variables at the solution (the quadrotors' radius and
     /// centre; empty for tasks without them).
     pub task_parameters: Vec<f64>,
+    /// Messages the agent dropped since its previous actuation, per sending service.
+    pub dropped: std::collections::BTreeMap<String, u64>,
 }
 
 /// Agent → plant: the input to apply now (SI). (The plan it belongs to travels to the

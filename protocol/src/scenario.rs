@@ -892,6 +892,26 @@ impl Scenario {
             .map(|k| k as u32 + 1)
     }
 
+    /// The most neighbours an agent has in any topology the scripted events produce.
+    pub fn max_degree(&self) -> usize {
+        let mut alive: BTreeSet<AgentId> = self.agent_ids().into_iter().collect();
+        let degree = |alive: &BTreeSet<AgentId>| {
+            self.topology(alive)
+                .iter()
+                .map(|(_, n)| n.len())
+                .max()
+                .unwrap_or(0)
+        };
+        let mut most = degree(&alive);
+        for ev in &self.events {
+            for a in &ev.remove {
+                alive.remove(a);
+            }
+            most = most.max(degree(&alive));
+        }
+        most
+    }
+
     /// Agent ids in file order.
     pub fn agent_ids(&self) -> Vec<AgentId> {
         self.agents.iter().map(|a| a.id).collect()

@@ -90,3 +90,23 @@ fn huge_unknown_field_is_not_echoed_works() {
     );
     assert!(err.len() < 5_000, "the error is {} bytes long", err.len());
 }
+
+/// The largest degree over the scripted topologies, which sizes the subscriber buffers:
+/// the satellites' chain keeps degree 2 through the deorbit, the quadrotors' complete graph
+/// has 3, a star's hub as many as it has leaves.
+#[test]
+fn max_degree_covers_the_scripted_topologies_works() {
+    let sat = Scenario::load(&dir("satellites.toml")).unwrap();
+    assert_eq!(sat.max_degree(), 2);
+    let quad = Scenario::load(&dir("quadrotors.toml")).unwrap();
+    assert_eq!(quad.max_degree(), 3);
+    let mut wheel = sat.clone();
+    wheel.edges = vec![[1, 2], [1, 3], [1, 4], [1, 5]];
+    wheel.events.clear();
+    assert_eq!(wheel.max_degree(), 4);
+    assert_eq!(
+        dyncoop_protocol::ipc::buffer_for(40),
+        2 * 41 + 8,
+        "a complete graph of 41 needs more than the default 32"
+    );
+}
