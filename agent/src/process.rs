@@ -326,8 +326,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     id: AgentId,
     run: u64,
 ) -> Result<(), AgentProcessError> {
-    let ns = RunNamespace::for_scenario(run, scenario)
-        .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
+    let ns = RunNamespace::for_scenario(run, scenario).with_env()?;
     let mut ep = Endpoint::new(&ns, &agent_name(id))?;
     ep.connect("plant")?;
     ep.connect("launcher")?;

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod multi;
 pub mod plot;
 pub mod progress;
+pub mod record;
 pub mod remote;
 pub mod report;
 pub mod summary;
@@ -30,6 +31,8 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     /// Print a progress line per step to stderr.
     pub progress: bool,
+    /// Record every message to `traffic.mcap` (process runs).
+    pub record: bool,
 }
 
 pub use multi::run_processes;

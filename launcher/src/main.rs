@@ -33,6 +33,10 @@ enum Command {
         /// QP backend, overriding the scenario's `mpc.qp_backend`.
         #[arg(long, value_parser = ["clarabel", "active-set"])]
         qp_backend: Option<String>,
+        /// Record every message sent and received to traffic.mcap in the run folder
+        /// (process runs; opens in Foxglove).
+        #[arg(long, conflicts_with = "in_process")]
+        record: bool,
     },
     /// Remove agents from a live run (they leave at the next step boundary).
     Remove {
@@ -124,12 +128,14 @@ fn run() -> anyhow::Result<()> {
             steps,
             out,
             qp_backend,
+            record,
         } => {
             let s = load_with_backend(&scenario, qp_backend.as_deref())?;
             let opts = RunOptions {
                 steps,
                 out,
                 progress: true,
+                record,
             };
             let (summary, dir) = if in_process {
                 run_in_process(&s, &opts)?

@@ -42,7 +42,7 @@ fn spawn(
     exe: &Path,
     args: &[String],
     log_name: &str,
-    secret: &str,
+    env: &[(&str, String)],
 ) -> anyhow::Result<Child> {
     if !exe.exists() {
         bail!("{} not found: build the workspace (cargo build --release) so the launcher finds its sibling binaries", exe.display());
@@ -50,7 +50,7 @@ fn spawn(
     let stderr = std::fs::File::create(dir.join(format!("{log_name}.stderr")))?;
     Command::new(exe)
         .args(args)
-        .env(dyncoop_protocol::ipc::SECRET_ENV, secret)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(stderr)
@@ -190,7 +190,12 @@ pub fn run_processes(
             dyncoop_protocol::ipc::secret_hex(&secret).as_bytes(),
         )?;
     }
-    let ns = RunNamespace::for_scenario(run, s).with_secret(secret);
+    let mut ns = RunNamespace::for_scenario(run, s).with_secret(secret);
+    let traffic = dir.join("traffic");
+    if opts.record {
+        std::fs::create_dir_all(&traffic)?;
+        ns = ns.with_recording(traffic.clone());
+    }
     // Before any clean-up of dead nodes, which may reach iceoryx2's global configuration.
     ns.install_global_config();
     let stale = RunNamespace::clean_stale_runs();
@@ -221,6 +226,18 @@ pub fn run_processes(
     for r in &summary.per_step {
         for (sender, n) in &r.dropped_messages {
             *summary.dropped_messages.entry(sender.clone()).or_default() += n;
+        }
+    }
+    if opts.record {
+        // The per-process records stay if they cannot be merged: nothing recorded is lost.
+        match crate::record::merge(s, &traffic, &dir.join("traffic.mcap")) {
+            Ok(n) => {
+                tracing::info!(messages = n, "traffic.mcap written");
+                let _ = std::fs::remove_dir_all(&traffic);
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "traffic.mcap not written; the records are in traffic/")
+            }
         }
     }
     crate::finish_run(s, &dir, &mut summary, &outcome)?;
@@ -390,7 +407,13 @@ fn supervise_inner(
 /// Start the plant and one process per agent; their pids go to `pids.json`.
 fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyhow::Result<()> {
     let (dir, run) = (ctx.dir, ctx.run);
-    let secret = dyncoop_protocol::ipc::secret_hex(&ctx.ns.secret);
+    let mut env = vec![(
+        dyncoop_protocol::ipc::SECRET_ENV,
+        dyncoop_protocol::ipc::secret_hex(&ctx.ns.secret),
+    )];
+    if let Some(d) = &ctx.ns.record_dir {
+        env.push((dyncoop_protocol::ipc::RECORD_ENV, d.display().to_string()));
+    }
     let bins = bin_dir()?;
     let scenario_path = dir.join("scenario.toml");
     children.insert(
@@ -407,7 +430,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
                 ctx.steps.to_string(),
             ],
             "plant",
-            &secret,
+            &env,
         )?,
     );
     for a in ctx.s.agent_ids() {
@@ -423,7 +446,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
         ];
         children.insert(
             agent_name(a),
-            spawn(dir, &bins.join("agent"), &args, &agent_name(a), &secret)?,
+            spawn(dir, &bins.join("agent"), &args, &agent_name(a), &env)?,
         );
     }
     // For tools and tests that need to signal a process of the run.

@@ -36,6 +36,7 @@ fn check_run(s: &Scenario, steps: u32) {
             steps: Some(steps),
             out: Some(dir.clone()),
             progress: false,
+            record: false,
         },
     )
     .unwrap();
@@ -127,6 +128,7 @@ fn narrow_path_short_in_process_works() {
             steps: None,
             out: Some(dir.clone()),
             progress: false,
+            record: false,
         },
     )
     .unwrap();
@@ -181,6 +183,7 @@ fn quadrotors_short_in_process_works() {
             steps: None,
             out: Some(dir.clone()),
             progress: false,
+            record: false,
         },
     )
     .unwrap();
@@ -252,6 +255,7 @@ fn short_scenarios_match_their_golden_trajectories_works() {
                 steps: Some(5),
                 out: Some(dir.clone()),
                 progress: false,
+                record: false,
             },
         )
         .unwrap();

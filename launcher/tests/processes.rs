@@ -446,6 +446,58 @@ fn forty_agents_as_processes_works() {
     );
 }
 
+/// `--record` writes `traffic.mcap`, which the `mcap` crate reads back with the expected
+/// counts: per step of the five-satellite chain, each agent sends its plan once and the
+/// 8 ends of the 4 links receive one each; the plant sends one measurement, which each
+/// agent receives; the plant's measurements become one `/states` message per agent and
+/// step. Recording does not change the trajectories.
+#[test]
+fn recording_writes_a_readable_mcap_works() {
+    let (file, dir) = light_scenario("record", 3, false);
+    run(&file, &dir.join("plain"), &[]);
+    run(&file, &dir.join("rec"), &["--record"]);
+    assert!(
+        std::fs::read(dir.join("plain/trajectories.csv")).unwrap()
+            == std::fs::read(dir.join("rec/trajectories.csv")).unwrap(),
+        "recording changed the trajectories"
+    );
+    assert!(
+        !dir.join("rec/traffic").exists(),
+        "the per-process records are merged"
+    );
+    let bytes = std::fs::read(dir.join("rec/traffic.mcap")).unwrap();
+    let mut count: std::collections::BTreeMap<(String, String), usize> = Default::default();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        let body: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        // Receives by agents only: the plant and the launcher hear every agent too.
+        let by_agent = body["process"]
+            .as_str()
+            .is_some_and(|p| p.starts_with("agent-"));
+        let direction = match body["direction"].as_str() {
+            Some("recv") if !by_agent => continue,
+            d => d.unwrap_or("").to_string(),
+        };
+        *count.entry((topic, direction)).or_default() += 1;
+    }
+    let n = |topic: &str, dir: &str| count.get(&(topic.into(), dir.into())).copied().unwrap_or(0);
+    let steps = 3;
+    assert_eq!(n("/plan", "send"), 5 * steps, "{count:?}");
+    assert_eq!(n("/plan", "recv"), 8 * steps, "{count:?}");
+    // Every proposal goes to one owner, but all the sender's neighbours receive it.
+    assert!(
+        n("/proposal", "send") > 0 && n("/consensus", "send") > 0,
+        "{count:?}"
+    );
+    assert_eq!(n("/states", ""), 5 * steps, "{count:?}");
+    assert_eq!(n("/measurement", "send"), steps, "{count:?}");
+    assert_eq!(n("/actuation", "send"), 5 * steps, "{count:?}");
+    // Agents hear their neighbours' actuations too (the service is shared).
+    assert_eq!(n("/actuation", "recv"), 8 * steps, "{count:?}");
+    assert_eq!(n("/measurement", "recv"), 5 * steps, "{count:?}");
+}
+
 /// A local process that finds the run's services and speaks on them in others' names.
 /// Knowing the run's secret (the same user can read `run.secret`), a second publisher on
 /// the plant's service sends malformed measurements and an actuation in agent 1's name;

@@ -82,8 +82,7 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     dir: &Path,
     steps: u32,
 ) -> Result<u32, PlantProcessError> {
-    let ns = RunNamespace::for_scenario(run, scenario)
-        .with_secret(dyncoop_protocol::ipc::secret_from_env()?);
+    let ns = RunNamespace::for_scenario(run, scenario).with_env()?;
     let mut ep = Endpoint::new(&ns, "plant")?;
     ep.connect("launcher")?;
     let ids = scenario.agent_ids();

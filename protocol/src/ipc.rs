@@ -46,6 +46,51 @@ pub struct RunNamespace {
     pub secret: Secret,
     /// Messages a subscriber holds per publisher ([`buffer_for`]).
     pub buffer: usize,
+    /// Where each endpoint records what it sends and receives (`launcher run --record`).
+    pub record_dir: Option<std::path::PathBuf>,
+}
+
+/// The environment variable that tells a run's processes to record their traffic, and
+/// where (a folder; each process writes `<name>.jsonl` there).
+pub const RECORD_ENV: &str = "DYNCOOP_RECORD";
+
+/// One process's record of its traffic: a JSON line per message sent or received, with
+/// the time (ns since the Unix epoch), the direction, this process, its peers and the
+/// decoded message. Written through at once, so a killed process loses nothing it handled.
+struct Recorder {
+    out: std::fs::File,
+    name: String,
+}
+
+impl Recorder {
+    fn create(dir: &std::path::Path, name: &str) -> Result<Self, IpcError> {
+        let out = std::fs::File::create(dir.join(format!("{name}.jsonl")))
+            .map_err(err("traffic record"))?;
+        Ok(Self {
+            out,
+            name: name.to_string(),
+        })
+    }
+
+    fn record(&mut self, direction: &str, peers: &[&str], m: &Message) {
+        use std::io::Write;
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        let line = serde_json::json!({
+            "t": t,
+            "direction": direction,
+            "process": self.name,
+            "peers": peers,
+            "kind": format!("{:?}", m.payload.kind()).to_lowercase(),
+            "message": m,
+        });
+        let mut text = line.to_string();
+        text.push('\n');
+        if let Err(e) = self.out.write_all(text.as_bytes()) {
+            tracing::warn!(error = %e, "could not record a message");
+        }
+    }
 }
 
 /// The subscriber buffer for agents with up to `degree` neighbours: a neighbour that is an
@@ -115,7 +160,22 @@ impl RunNamespace {
             agents,
             secret: [0; 16],
             buffer: BUFFER,
+            record_dir: None,
         }
+    }
+
+    /// The same namespace with what the launcher hands its children in the environment:
+    /// the run's secret (required) and whether to record traffic ([`RECORD_ENV`]).
+    pub fn with_env(mut self) -> Result<Self, IpcError> {
+        self.secret = secret_from_env()?;
+        self.record_dir = std::env::var_os(RECORD_ENV).map(std::path::PathBuf::from);
+        Ok(self)
+    }
+
+    /// The same namespace, recording every endpoint's traffic into `dir`.
+    pub fn with_recording(mut self, dir: std::path::PathBuf) -> Self {
+        self.record_dir = Some(dir);
+        self
     }
 
     /// The namespace of run `run` of scenario `s` (its agent count and the buffer for its
@@ -216,6 +276,7 @@ impl RunNamespace {
             agents: 0,
             secret: [0; 16],
             buffer: BUFFER,
+            record_dir: None,
         }
     }
 
@@ -327,6 +388,8 @@ pub struct Endpoint {
     secret: Secret,
     /// Subscriber buffer size.
     buffer: usize,
+    /// Records the traffic, if the run does.
+    recorder: Option<Recorder>,
     /// Bytes sent and received, for the traffic log.
     pub bytes_sent: u64,
 }
@@ -370,6 +433,10 @@ impl Endpoint {
             notifiers: BTreeMap::new(),
             secret: ns.secret,
             buffer: ns.buffer,
+            recorder: match &ns.record_dir {
+                Some(d) => Some(Recorder::create(d, name)?),
+                None => None,
+            },
             bytes_sent: 0,
         })
     }
@@ -417,6 +484,9 @@ impl Endpoint {
             .map_err(err("loan"))?;
         let sample = sample.write_from_slice(&bytes);
         sample.send().map_err(err("send"))?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.record("send", wake, msg);
+        }
         for w in wake {
             if let Some(n) = self.notifiers.get(*w) {
                 // A peer that is gone cannot be woken; its departure is handled elsewhere.
@@ -457,6 +527,9 @@ impl Endpoint {
                             Some((s, body)) if s == self.secret => decode(body),
                             _ => Err(crate::DecodeError::Unauthenticated),
                         };
+                        if let (Some(r), Ok(m)) = (self.recorder.as_mut(), &m) {
+                            r.record("recv", &[peer.as_str()], m);
+                        }
                         out.push((peer.clone(), p.len(), m));
                     }
                     Ok(None) => break,
