@@ -8,6 +8,7 @@ pub mod plot;
 pub mod progress;
 pub mod record;
 pub mod remote;
+pub mod replay;
 pub mod report;
 pub mod summary;
 pub mod traffic;

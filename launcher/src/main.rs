@@ -47,6 +47,15 @@ enum Command {
         #[arg(required = true)]
         agents: Vec<u32>,
     },
+    /// Solve one agent of a recorded run (--record) again alone, from the messages it
+    /// received, and check that it sends the same ones.
+    Replay {
+        /// The run folder (with traffic.mcap).
+        run: PathBuf,
+        /// The agent to replay.
+        #[arg(long)]
+        agent: u32,
+    },
     /// Summarize the message traffic of a finished run (needs RUST_LOG=info,traffic=debug).
     Traffic {
         /// The run folder.
@@ -150,6 +159,9 @@ fn run() -> anyhow::Result<()> {
         Command::Remove { run, agents } => {
             dyncoop_launcher::remote::remove(&run, &agents)?;
             println!("agents {agents:?} leave {} at the next step", run.display());
+        }
+        Command::Replay { run, agent } => {
+            print!("{}", dyncoop_launcher::replay::replay(&run, agent)?);
         }
         Command::Traffic { run } => {
             print!("{}", dyncoop_launcher::traffic::table(&run)?);

@@ -496,6 +496,41 @@ fn recording_writes_a_readable_mcap_works() {
     // Agents hear their neighbours' actuations too (the service is shared).
     assert_eq!(n("/actuation", "recv"), 8 * steps, "{count:?}");
     assert_eq!(n("/measurement", "recv"), 5 * steps, "{count:?}");
+
+    // Replay: each agent alone, from what it received, sends what it sent.
+    for agent in ["1", "3"] {
+        let out = launcher(&[
+            "replay",
+            dir.join("rec").to_str().unwrap(),
+            "--agent",
+            agent,
+        ])
+        .output()
+        .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "replay of {agent}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(text.contains("bit-identical"), "{text}");
+    }
+    // A different problem (another ADMM penalty) is caught at its first message.
+    let scenario = dir.join("rec/scenario.toml");
+    let text = std::fs::read_to_string(&scenario).unwrap();
+    std::fs::write(
+        &scenario,
+        text.replacen("admm_penalty = 2.0", "admm_penalty = 2.5", 1),
+    )
+    .unwrap();
+    let out = launcher(&["replay", dir.join("rec").to_str().unwrap(), "--agent", "3"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("differs from the recorded one"),
+        "{err}"
+    );
 }
 
 /// A local process that finds the run's services and speaks on them in others' names.
