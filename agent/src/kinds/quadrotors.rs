@@ -96,8 +96,9 @@ fn apart(a: usize, b: usize, d: f64) -> IneqRow {
 }
 
 /// Collision avoidance with every neighbour: on the predicted positions `x(1..N)` and on
-/// the reference outputs.
-fn collision_rows(layout: &Layout, d: f64, d_ref: f64) -> Vec<IneqRow> {
+/// the reference outputs (both phases).
+fn collision_rows(layout: &Layout, spec: &QuadrotorSpec) -> Vec<IneqRow> {
+    let (d, d_ref) = (spec.collision_distance, spec.reference_collision_distance);
     let mut rows = Vec::new();
     for c in &layout.copies {
         let j = c.owner;
@@ -114,6 +115,14 @@ fn collision_rows(layout: &Layout, d: f64, d_ref: f64) -> Vec<IneqRow> {
         }
     }
     rows
+}
+
+/// The terms of a phase's objective, reported as cooperation cost.
+fn cooperation(terms: Vec<Box<dyn ObjectiveTerm>>) -> Box<dyn ObjectiveTerm> {
+    Box::new(SumTerm {
+        part: CostPart::Cooperation,
+        terms,
+    })
 }
 
 /// Phase 1: the circle.
@@ -193,18 +202,11 @@ impl CooperationObjective for Circle {
             }
         }
         terms.push(Box::new(star));
-        Box::new(SumTerm {
-            part: CostPart::Cooperation,
-            terms,
-        })
+        cooperation(terms)
     }
 
     fn constraints(&self, _me: AgentId, layout: &Layout) -> Vec<IneqRow> {
-        collision_rows(
-            layout,
-            self.spec.collision_distance,
-            self.spec.reference_collision_distance,
-        )
+        collision_rows(layout, &self.spec)
     }
 }
 
@@ -267,18 +269,11 @@ impl CooperationObjective for Flocking {
             }
         }
         terms.push(Box::new(q));
-        Box::new(SumTerm {
-            part: CostPart::Cooperation,
-            terms,
-        })
+        cooperation(terms)
     }
 
     fn constraints(&self, _me: AgentId, layout: &Layout) -> Vec<IneqRow> {
-        collision_rows(
-            layout,
-            self.spec.collision_distance,
-            self.spec.reference_collision_distance,
-        )
+        collision_rows(layout, &self.spec)
     }
 }
 
