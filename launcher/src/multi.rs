@@ -152,9 +152,9 @@ pub fn run_processes(
     let most = dyncoop_protocol::ipc::MAX_AGENTS;
     if s.agents.len() > most {
         bail!(
-            "{} has {} agents; a process run holds at most {most} (every agent hears every \
-             agent, so its shared memory grows with the square of the agents); run it with \
-             --in-process",
+            "{} has {} agents; a process run holds at most {most} (the plant and the launcher \
+             hear every agent, and the shared memory grows with the square of the agents); \
+             run it with --in-process",
             s.name,
             s.agents.len(),
         );

@@ -328,9 +328,9 @@ impl RunNamespace {
     }
 }
 
-/// Most agents of a process run. Every agent hears every agent's service, so the shared
-/// memory of a run grows with the square of its agents (each subscriber has its own
-/// [`BUFFER`]); `launcher scale` measures runs of up to 64.
+/// Most agents of a process run. Every service may have a subscriber per agent (the limits
+/// are static), so the shared memory a run reserves grows with the square of its agents;
+/// `launcher scale` measures runs of up to 64.
 pub const MAX_AGENTS: usize = 128;
 
 /// Messages a subscriber may hold per publisher before the oldest is overwritten. A
