@@ -83,6 +83,47 @@ pub fn check(s: &Scenario) -> Result<(), String> {
     }
 }
 
+/// A vector of a validated scenario as the fixed-size array the solver takes.
+fn array<const K: usize>(v: &[f64]) -> [f64; K] {
+    std::array::from_fn(|i| v[i])
+}
+
+/// The local problem of a kind whose solver works in SI units (no scaling): the
+/// scenario's horizon, period, weights and bounds, with the reference bounds `reference`
+/// (states, inputs, outputs: lower and upper each) and the output components `outputs`.
+/// The rest is the plain case, which a kind overrides where it differs: no gain per
+/// period, a terminal equality, zero input at rest, no drop-curvature rule.
+pub fn si_spec<const NX: usize, const NU: usize>(
+    s: &Scenario,
+    reference: [&[f64]; 6],
+    outputs: Vec<usize>,
+) -> MpcSpec<NX, NU> {
+    let c = &s.constraints;
+    let [xt_lb, xt_ub, ut_lb, ut_ub, yt_lb, yt_ub] = reference;
+    MpcSpec {
+        horizon: s.mpc.horizon as usize,
+        period: s.mpc.period as usize,
+        q: array(&s.cost.state_weights),
+        r: array(&s.cost.input_weights),
+        change_weight: s.cost.change_weight,
+        x_lb: array(&c.state_min),
+        x_ub: array(&c.state_max),
+        u_lb: array(&c.input_min),
+        u_ub: array(&c.input_max),
+        xt_lb: array(xt_lb),
+        xt_ub: array(xt_ub),
+        ut_lb: array(ut_lb),
+        ut_ub: array(ut_ub),
+        yt_lb: yt_lb.to_vec(),
+        yt_ub: yt_ub.to_vec(),
+        period_offset: [0.0; NX],
+        outputs,
+        drop_curvature: false,
+        terminal: crate::problem::TerminalKind::Equality,
+        u_rest: [0.0; NU],
+    }
+}
+
 /// Map the scenario's integrator onto the dynamics crate's.
 pub fn integrator(k: IntegratorKind) -> Integrator {
     match k {

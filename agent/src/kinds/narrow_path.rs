@@ -7,9 +7,9 @@
 //! distance of its reference output to its goal. Neighbours copy each other's predicted
 //! states (a shared block), which ADMM drives to agreement with the owner's.
 
-use super::{integrator, settings, Setup};
+use super::{integrator, settings, si_spec, Setup};
 use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, RowFn, SmoothTerm, SumTerm};
-use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec, TerminalKind};
+use crate::problem::{BlockKind, CooperationObjective, Layout};
 use dyncoop_dynamics::{DoubleIntegrator, Sampled, Scaling};
 use dyncoop_protocol::scenario::{ModelSpec, NarrowPathSpec, Scenario, TaskSpec};
 use dyncoop_protocol::AgentId;
@@ -135,32 +135,20 @@ pub fn setup(s: &Scenario) -> Setup<DoubleIntegrator, 4, 2> {
     let TaskSpec::NarrowPath(np) = &s.task else {
         panic!("the narrow-path kind needs the narrow_path task (validated scenarios only)")
     };
-    let arr4 = |v: &[f64]| -> [f64; 4] { std::array::from_fn(|i| v[i]) };
-    let arr2 = |v: &[f64]| -> [f64; 2] { std::array::from_fn(|i| v[i]) };
-    let c = &s.constraints;
-    let spec = MpcSpec {
-        horizon: s.mpc.horizon as usize,
-        period: s.mpc.period as usize,
-        q: arr4(&s.cost.state_weights),
-        r: arr2(&s.cost.input_weights),
-        change_weight: s.cost.change_weight,
-        x_lb: arr4(&c.state_min),
-        x_ub: arr4(&c.state_max),
-        u_lb: arr2(&c.input_min),
-        u_ub: arr2(&c.input_max),
-        xt_lb: arr4(&np.reference_state_min),
-        xt_ub: arr4(&np.reference_state_max),
-        ut_lb: arr2(&np.reference_input_min),
-        ut_ub: arr2(&np.reference_input_max),
-        yt_lb: np.reference_output_min.clone(),
-        yt_ub: np.reference_output_max.clone(),
-        period_offset: [0.0; 4],
-        outputs: vec![0, 1],
-        // The authors apply the drop-curvature rule to satellites and quadrotors only.
-        drop_curvature: false,
-        terminal: TerminalKind::Equality,
-        u_rest: [0.0; 2],
-    };
+    // The plain case throughout: the authors apply the drop-curvature rule to satellites
+    // and quadrotors only.
+    let spec = si_spec(
+        s,
+        [
+            &np.reference_state_min,
+            &np.reference_state_max,
+            &np.reference_input_min,
+            &np.reference_input_max,
+            &np.reference_output_min,
+            &np.reference_output_max,
+        ],
+        vec![0, 1],
+    );
     let goals = s
         .agents
         .iter()

@@ -10,7 +10,7 @@
 //! `θ = (1/cos² θ_r, 1/cos² φ_r)` in `[1, 1/cos²(0.75)]²` for the references' tilt bound
 //! 0.75 rad.
 
-use super::{integrator, settings, Phase, Setup};
+use super::{integrator, settings, si_spec, Phase, Setup};
 use crate::nlp::{CostPart, IneqRow, ObjectiveTerm, Quadratic, RowFn, SmoothTerm, SumTerm};
 use crate::problem::{BlockKind, CooperationObjective, Layout, MpcSpec, TerminalKind};
 use crate::solver::SolverSettings;
@@ -303,30 +303,25 @@ pub fn setup(s: &Scenario) -> Setup<Quadrotor, 10, 3> {
             vec![(x[3].cos().powi(2)).recip(), (x[4].cos().powi(2)).recip()]
         }),
     }));
-    let arr10 = |v: &[f64]| -> [f64; 10] { std::array::from_fn(|i| v[i]) };
-    let arr3 = |v: &[f64]| -> [f64; 3] { std::array::from_fn(|i| v[i]) };
-    let (c, r) = (&s.constraints, &qs.reference);
+    let r = &qs.reference;
     let spec = |horizon: u32, period: u32| MpcSpec {
         horizon: horizon as usize,
         period: period as usize,
-        q: arr10(&s.cost.state_weights),
-        r: arr3(&s.cost.input_weights),
-        change_weight: s.cost.change_weight,
-        x_lb: arr10(&c.state_min),
-        x_ub: arr10(&c.state_max),
-        u_lb: arr3(&c.input_min),
-        u_ub: arr3(&c.input_max),
-        xt_lb: arr10(&r.state_min),
-        xt_ub: arr10(&r.state_max),
-        ut_lb: arr3(&r.input_min),
-        ut_ub: arr3(&r.input_max),
-        yt_lb: r.output_min.clone(),
-        yt_ub: r.output_max.clone(),
-        period_offset: [0.0; 10],
-        outputs: vec![0, 1, 2],
         drop_curvature: true,
         terminal: terminal.clone(),
         u_rest: [0.0, 0.0, model.model.hover_thrust()],
+        ..si_spec(
+            s,
+            [
+                &r.state_min,
+                &r.state_max,
+                &r.input_min,
+                &r.input_max,
+                &r.output_min,
+                &r.output_max,
+            ],
+            vec![0, 1, 2],
+        )
     };
     let f = &qs.flocking;
     let start = s
