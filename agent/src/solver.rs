@@ -85,7 +85,7 @@ pub struct SolverState {
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
     active_set: Option<Vec<i8>>,
-    next_candidate: Option<Vec<f64>>,
+    switched: bool,
 }
 
 impl StepReport {
@@ -123,9 +123,9 @@ pub struct AgentSolver<M, const NX: usize, const NU: usize> {
     /// Holder sets of every owner's blocks, per kind, in the current topology (owner
     /// included).
     holders: Holders,
-    /// The candidate of the coming step when it is not the shifted solution (after a task
-    /// switch).
-    next_candidate: Option<Vec<f64>>,
+    /// `prev` is already the coming step's candidate (a task switch made it), not a
+    /// solution to shift.
+    switched: bool,
     /// The task's phase in force (0 until a switch).
     phase: u32,
     prev: Option<Vec<f64>>,
@@ -170,7 +170,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             epoch: 0,
             topology: topology.to_vec(),
             holders,
-            next_candidate: None,
+            switched: false,
             phase: 0,
             prev: None,
             lambda: vec![0.0; m_eq],
@@ -198,7 +198,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             y_pr: self.y_pr.clone(),
             omit_change_once: self.omit_change_once,
             active_set: self.qp.active_set(),
-            next_candidate: self.next_candidate.clone(),
+            switched: self.switched,
         }
     }
 
@@ -211,7 +211,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.y_pr = s.y_pr;
         self.omit_change_once = s.omit_change_once;
         self.qp.set_active_set(s.active_set.unwrap_or_default());
-        self.next_candidate = s.next_candidate;
+        self.switched = s.switched;
     }
 
     /// An input in internal units as SI.
@@ -262,11 +262,6 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         gamma[..own_end].copy_from_slice(&self.gamma[..own_end]);
         if let (Some(p), Some(old)) = (prev.as_mut(), self.prev.as_ref()) {
             p[..own_end].copy_from_slice(&old[..own_end]);
-        }
-        // A switched candidate keeps its own part; the plans refill the copies.
-        if let Some(c) = self.next_candidate.as_mut() {
-            c.resize(own_end, 0.0);
-            c.resize(layout.n, 0.0);
         }
         let same = |owner: AgentId, k: BlockKind| {
             let kind_of = |h: &Holders| h.get(&owner).and_then(|m| m.get(&k)).cloned();
@@ -341,16 +336,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         }
         self.phase = phase;
         let layout = layout_for(coop.as_ref(), self.id, &spec, &self.topology);
-        let params: Vec<f64> = match (coop.parameter_bounds().len(), self.layout.params) {
-            (0, _) => Vec::new(),
-            (k, old) if k == old => {
-                let own = self
-                    .prev
-                    .as_ref()
-                    .map(|p| p[self.layout.own_range(BlockKind::Params)].to_vec());
-                own.unwrap_or_else(|| vec![0.0; k])
+        // The task's own variables carry over if the new task has as many.
+        let params = match &self.prev {
+            Some(p) if layout.params == self.layout.params => {
+                p[self.layout.own_range(BlockKind::Params)].to_vec()
             }
-            (k, _) => vec![0.0; k],
+            _ => vec![0.0; layout.params],
         };
         let candidate = self.prev.as_ref().map(|prev| {
             warm_start_switched(
@@ -372,8 +363,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.nu = vec![0.0; inequality_rows(&spec, coop.as_ref(), self.id, &layout).len()];
         self.gamma = vec![0.0; layout.n];
         self.holders = holders_of(coop.as_ref(), &self.topology);
-        self.prev = candidate.clone();
-        self.next_candidate = candidate;
+        self.switched = candidate.is_some();
+        self.prev = candidate;
         self.qp.set_active_set(Vec::new());
         self.layout = layout;
         self.spec = spec;
@@ -427,10 +418,8 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
 
     /// The candidate (warm start) for the coming step, before plans are exchanged.
     pub fn candidate(&self, x0: &SVector<f64, NX>) -> Vec<f64> {
-        if let Some(c) = &self.next_candidate {
-            return c.clone();
-        }
         match &self.prev {
+            Some(p) if self.switched => p.clone(),
             Some(p) => warm_start_shifted(&self.model, &self.spec, &self.layout, p),
             None => {
                 let y0: Vec<f64> = self.spec.outputs.iter().map(|&o| x0[o]).collect();
@@ -557,7 +546,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let (yt, ylen) = (lay.yt(), lay.y_len());
         self.y_pr = Some(shift_output(&self.spec, &w_local[yt..yt + ylen]));
         self.prev = Some(w_local.clone());
-        self.next_candidate = None;
+        self.switched = false;
         self.omit_change_once = false;
         report.task_parameters = w_local[lay.own_range(BlockKind::Params)].to_vec();
         report.w = w_local;
