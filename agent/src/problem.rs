@@ -514,7 +514,7 @@ fn terminal_function<const NX: usize, const NU: usize>(
         .collect();
     let ts = ts.clone();
     let f: RowFn = Arc::new(move |v: &[HyperDual64]| {
-        let dx: Vec<HyperDual64> = (0..NX).map(|a| v[a] - v[NX + a] - wrap[a]).collect();
+        let dx: [HyperDual64; NX] = std::array::from_fn(|a| v[a] - v[NX + a] - wrap[a]);
         ts.cost(&dx, &v[NX..])
     });
     Some((vars, f))

@@ -424,49 +424,47 @@ fn adopt<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     current: &mut Option<(u32, SVector<f64, NX>, SolverState)>,
     hello: &impl Fn(u32, u32, Payload) -> Message,
 ) -> Result<bool, AgentProcessError> {
-    if let Control::SwitchTask { epoch, phase, .. } = c {
-        if epoch <= solver.epoch() {
-            return Ok(true);
-        }
-        if let Some((_, _, state)) = current.as_ref() {
-            solver.restore(state.clone());
-        }
-        if !setup.switch(solver, epoch, phase) {
-            return Err(AgentProcessError::UnknownPhase(phase));
-        }
-        tr.set_topology(epoch, &solver.layout().neighbours())?;
-        tracing::info!(agent = solver.id(), epoch, phase, "switched task");
-        if let Some((step, x, _)) = current.clone() {
-            *current = Some((step, x, solver.snapshot()));
-            solve(solver, tr, step, &x, current, hello)?;
-        }
-        return Ok(true);
-    }
-    let Control::Topology {
-        epoch,
-        neighbours,
-        cause,
-        ..
-    } = c
-    else {
-        return Ok(true);
-    };
     let id = solver.id();
-    if !neighbours.iter().any(|(a, _)| *a == id) {
-        tracing::info!(agent = id, epoch, cause = %cause, "removed from the run");
-        return Ok(false);
-    }
+    let epoch = match &c {
+        Control::Topology {
+            epoch,
+            neighbours,
+            cause,
+            ..
+        } => {
+            if !neighbours.iter().any(|(a, _)| *a == id) {
+                tracing::info!(agent = id, epoch, cause = %cause, "removed from the run");
+                return Ok(false);
+            }
+            *epoch
+        }
+        Control::SwitchTask { epoch, .. } => *epoch,
+        Control::Shutdown => return Ok(true),
+    };
     if epoch <= solver.epoch() {
         return Ok(true);
     }
     // Roll back a step that was under way (or already answered): it is solved again in the
-    // new topology.
+    // new epoch.
     if let Some((_, _, state)) = current.as_ref() {
         solver.restore(state.clone());
     }
-    solver.set_topology(epoch, &neighbours);
+    match c {
+        Control::Topology {
+            neighbours, cause, ..
+        } => {
+            solver.set_topology(epoch, &neighbours);
+            tracing::info!(agent = id, epoch, cause = %cause, "new topology");
+        }
+        Control::SwitchTask { phase, .. } => {
+            if !setup.switch(solver, epoch, phase) {
+                return Err(AgentProcessError::UnknownPhase(phase));
+            }
+            tracing::info!(agent = id, epoch, phase, "switched task");
+        }
+        Control::Shutdown => {}
+    }
     tr.set_topology(epoch, &solver.layout().neighbours())?;
-    tracing::info!(agent = id, epoch, cause = %cause, "new topology");
     if let Some((step, x, _)) = current.clone() {
         *current = Some((step, x, solver.snapshot()));
         solve(solver, tr, step, &x, current, hello)?;
