@@ -7,9 +7,7 @@
 use anyhow::{bail, Context};
 use dyncoop_agent::kinds::{with_kind, Model, Setup, WithKind};
 use dyncoop_agent::transport::{Transport, TransportError};
-use dyncoop_protocol::{
-    encode, AgentId, Control, Key, Kind, Message, Payload, Scenario, StepStats,
-};
+use dyncoop_protocol::{encode, AgentId, Control, Key, Kind, Message, Payload, Scenario};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -271,7 +269,6 @@ fn replay_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
                 }
             }
         }
-        let _: StepStats = report.stats();
     }
     if let Some(d) = tr.first_difference {
         bail!(

@@ -353,32 +353,14 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     // Apply topologies that are due: from_step at or before the step under way (or about to start).
     let mut keep = VecDeque::new();
     while let Some(c) = st.pending.pop_front() {
-        if let Control::SwitchTask {
-            epoch, from_step, ..
-        } = c
-        {
-            // The same agents go on with another task: only the epoch changes, and inputs
-            // of the old one are void.
-            if from_step > step || epoch <= st.epoch {
-                if epoch > st.epoch {
-                    keep.push_back(c);
-                }
-                continue;
+        let (epoch, from_step) = match &c {
+            Control::Topology {
+                epoch, from_step, ..
             }
-            st.epoch = epoch;
-            st.scripted_done.insert(from_step);
-            got.clear();
-            tracing::info!(epoch, step, "plant adopted a task switch");
-            continue;
-        }
-        let Control::Topology {
-            epoch,
-            from_step,
-            ref neighbours,
-            cause,
-        } = c
-        else {
-            continue;
+            | Control::SwitchTask {
+                epoch, from_step, ..
+            } => (*epoch, *from_step),
+            Control::Shutdown => continue,
         };
         if from_step > step || epoch <= st.epoch {
             if epoch > st.epoch {
@@ -387,17 +369,31 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
             continue;
         }
         st.epoch = epoch;
-        if cause == TopologyCause::Scripted {
-            st.scripted_done.insert(from_step);
-        }
-        let live: BTreeSet<AgentId> = neighbours.iter().map(|(a, _)| *a).collect();
-        for gone in st.live.difference(&live) {
-            plant.remove(*gone);
-        }
-        st.live = live;
-        // Inputs computed in the old topology are void: the step is solved again.
+        // Inputs computed in the old epoch are void: the step is solved again.
         got.clear();
-        tracing::info!(epoch, step, live = ?st.live, "plant adopted a new topology");
+        match c {
+            Control::Topology {
+                ref neighbours,
+                cause,
+                ..
+            } => {
+                if cause == TopologyCause::Scripted {
+                    st.scripted_done.insert(from_step);
+                }
+                let live: BTreeSet<AgentId> = neighbours.iter().map(|(a, _)| *a).collect();
+                for gone in st.live.difference(&live) {
+                    plant.remove(*gone);
+                }
+                st.live = live;
+                tracing::info!(epoch, step, live = ?st.live, "plant adopted a new topology");
+            }
+            // The same agents go on with another task: only the epoch changes.
+            Control::SwitchTask { .. } => {
+                st.scripted_done.insert(from_step);
+                tracing::info!(epoch, step, "plant adopted a task switch");
+            }
+            Control::Shutdown => {}
+        }
     }
     st.pending = keep;
     Ok(())
