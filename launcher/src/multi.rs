@@ -407,13 +407,7 @@ fn supervise_inner(
 /// Start the plant and one process per agent; their pids go to `pids.json`.
 fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyhow::Result<()> {
     let (dir, run) = (ctx.dir, ctx.run);
-    let mut env = vec![(
-        dyncoop_protocol::ipc::SECRET_ENV,
-        dyncoop_protocol::ipc::secret_hex(&ctx.ns.secret),
-    )];
-    if let Some(d) = &ctx.ns.record_dir {
-        env.push((dyncoop_protocol::ipc::RECORD_ENV, d.display().to_string()));
-    }
+    let env = ctx.ns.child_env();
     let bins = bin_dir()?;
     let scenario_path = dir.join("scenario.toml");
     children.insert(

@@ -172,6 +172,16 @@ impl RunNamespace {
         Ok(self)
     }
 
+    /// The environment that hands this namespace's secret and recording to a child
+    /// process, which takes it up with [`with_env`](Self::with_env).
+    pub fn child_env(&self) -> Vec<(&'static str, String)> {
+        let mut env = vec![(SECRET_ENV, secret_hex(&self.secret))];
+        if let Some(d) = &self.record_dir {
+            env.push((RECORD_ENV, d.display().to_string()));
+        }
+        env
+    }
+
     /// The same namespace, recording every endpoint's traffic into `dir`.
     pub fn with_recording(mut self, dir: std::path::PathBuf) -> Self {
         self.record_dir = Some(dir);
