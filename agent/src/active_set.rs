@@ -30,10 +30,14 @@
 //! when a working set's factors cannot be refined at it.
 //!
 //! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
-//! mostly stays the same (91–100 % of consecutive QPs): starting from the previous solution,
-//! its working set and its multipliers, a solve is usually a few KKT back-substitutions and a
-//! ratio test. Across outer iterations the matrices change but the working set and the
-//! multipliers are kept; across steps the caller shifts the working set by one stage.
+//! mostly stays the same. So a solve first tries the working set it has: the exact KKT
+//! point of that set, by iterative refinement of the *unregularized* system from the
+//! previous solution with the regularized factors (`Core::same_set_solve`), is usually
+//! one or two back-substitutions, and when its bounds and multiplier signs hold it is the
+//! answer (98 % of the paper's satellite QPs). Only otherwise does the method of
+//! multipliers above run. Across outer iterations the matrices change but the working set,
+//! the multipliers and the penalty are kept; across steps the caller shifts the working
+//! set by one stage.
 //!
 //! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −μI]` is the equilibrated, regularized KKT matrix
 //! with the working set `W₀` of the last factorization eliminated (rows and columns of
@@ -199,6 +203,38 @@ struct Core {
     factorizations: u32,
     k0_solves: u64,
     work: Vec<f64>,
+    scratch: Scratch,
+}
+
+/// Work vectors of [`Core::same_set_solve`], kept so that a solve allocates nothing.
+#[derive(Default)]
+struct Scratch {
+    x0: Vec<f64>,
+    y0: Vec<f64>,
+    g: Vec<f64>,
+    aty: Vec<f64>,
+    rx: Vec<f64>,
+    dx: Vec<f64>,
+    ax: Vec<f64>,
+    ry: Vec<f64>,
+    dy: Vec<f64>,
+}
+
+impl Scratch {
+    fn resize(&mut self, n: usize, m: usize) {
+        for v in [
+            &mut self.x0,
+            &mut self.g,
+            &mut self.aty,
+            &mut self.rx,
+            &mut self.dx,
+        ] {
+            v.resize(n, 0.0);
+        }
+        for v in [&mut self.y0, &mut self.ax, &mut self.ry, &mut self.dy] {
+            v.resize(m, 0.0);
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -851,10 +887,125 @@ impl Core {
         (ok, eq, eq / bscale)
     }
 
+    /// The exact KKT point of the current working set, by iterative refinement of the
+    /// *unregularized* system with the regularized factors, from the current point and
+    /// multipliers. Inside ADMM only `q` moves and the optimal working set mostly stays;
+    /// then the answer is one correction of the previous solution plus at most one for the
+    /// factors' digits (1.5 back-substitutions on average for the satellites), where the
+    /// multiplier loop of [`Core::solve_loop`] takes two outer iterations of a refined
+    /// solve each (6.5).
+    ///
+    /// Returns whether it produced a certified optimum: free variables within their
+    /// bounds, fixed ones with multipliers of the right sign, stationarity and equality
+    /// residual at round-off. If not, the point and multipliers are as they were and the
+    /// caller runs the full method. At a (nearly) dependent working set the refinement does
+    /// not contract, which the progress test sees after one correction.
+    fn same_set_solve(&mut self) -> bool {
+        let (n, m) = (self.n, self.m);
+        self.clip();
+        let mut sc = std::mem::take(&mut self.scratch);
+        sc.resize(n, m);
+        sc.x0.copy_from_slice(&self.x);
+        sc.y0.copy_from_slice(&self.y);
+        let mut last = f64::INFINITY;
+        let mut done = false;
+        for it in 0..=MAX_REFINE {
+            // Exact residual: −(Px + q + Aᵀy) on free variables and b − Ax on the rows,
+            // each relative to the size of its terms, as `certify` measures them.
+            sc.g.copy_from_slice(&self.q);
+            self.p.mul_add(&self.x, &mut sc.g);
+            let (mut scale, mut stat) = (1.0f64, 0.0f64);
+            for k in 0..n {
+                let aty = self.a.col_dot(k, &self.y);
+                sc.aty[k] = aty;
+                scale = scale.max(sc.g[k].abs()).max(aty.abs());
+                sc.rx[k] = if self.st[k] == FREE {
+                    -(sc.g[k] + aty)
+                } else {
+                    0.0
+                };
+                stat = stat.max(sc.rx[k].abs());
+            }
+            sc.ax.iter_mut().for_each(|v| *v = 0.0);
+            self.a.mul_add(&self.x, &mut sc.ax);
+            let (mut bscale, mut eq) = (1.0f64, 0.0f64);
+            for r in 0..m {
+                sc.ry[r] = self.b[r] - sc.ax[r];
+                bscale = bscale.max(self.b[r].abs()).max(sc.ax[r].abs());
+                eq = eq.max(sc.ry[r].abs());
+            }
+            let (stat, eq) = (stat / scale, eq / bscale);
+            let rel = stat.max(eq);
+            if !rel.is_finite() {
+                break;
+            }
+            // At the target, or at the round-off floor (a correction gained < 10×).
+            if rel <= TOL_EQ || rel > MIN_PROGRESS * last {
+                done = stat <= TOL_KKT && eq <= TOL_EQ_FLOOR;
+                break;
+            }
+            last = rel;
+            if it == MAX_REFINE {
+                break;
+            }
+            if self
+                .kkt_solve_once(&sc.rx, &sc.ry, &mut sc.dx, &mut sc.dy)
+                .is_err()
+            {
+                break;
+            }
+            for k in 0..n {
+                self.x[k] += sc.dx[k];
+            }
+            for r in 0..m {
+                self.y[r] += sc.dy[r];
+            }
+        }
+        if done {
+            // The bound multipliers from the last residual's terms, and the optimality
+            // of the working set.
+            let tol_d = self.tol_dual();
+            for k in 0..n {
+                self.mu[k] = if self.st[k] == FREE {
+                    0.0
+                } else {
+                    -(sc.g[k] + sc.aty[k])
+                };
+            }
+            done = (0..n).all(|k| match self.st[k] {
+                FREE => {
+                    let tol = TOL_PRIMAL * self.scale[k];
+                    self.x[k] <= self.ub[k] + tol && self.x[k] >= self.lb[k] - tol
+                }
+                side => (side as f64) * self.mu[k] >= -tol_d,
+            });
+        }
+        if done {
+            // A free variable outside its bound by round-off moves onto it; only then has
+            // the certificate to be taken again.
+            let inside = (0..n).all(|k| self.x[k] >= self.lb[k] && self.x[k] <= self.ub[k]);
+            if !inside {
+                self.clip();
+                done = self.certify().0;
+            }
+        }
+        if done {
+            self.outer = 1;
+        } else {
+            self.x.copy_from_slice(&sc.x0);
+            self.y.copy_from_slice(&sc.y0);
+        }
+        self.scratch = sc;
+        done
+    }
+
     /// The proximal method of multipliers from the current point, working set and
     /// multipliers (any of them may be stale: the point is clipped into the bounds first).
     fn solve(&mut self, max_changes: u32) -> Result<(), Fail> {
         self.certified = None;
+        if self.same_set_solve() {
+            return Ok(());
+        }
         match self.solve_loop(max_changes) {
             // Polishing a certified point toward round-off failed: the certified point
             // is the answer.
@@ -1290,16 +1441,30 @@ impl QpBackend for ActiveSetQp {
     }
 
     /// Also forgets the multipliers, so that a step started from the same working set
-    /// takes the same path whatever came before (rolled-back steps).
+    /// takes the same path whatever came before (rolled-back steps). The penalty is kept
+    /// for a working set of the same variables (the next time step's, shifted): it has
+    /// adapted to the degeneracy of these problems, and starting it again from
+    /// [`PENALTY`] costs each step's first QP several refactorizations. A rolled-back
+    /// step sets it back with [`QpBackend::set_tuning`].
     fn set_active_set(&mut self, s: Vec<i8>) {
+        if s.len() != self.warm.len() {
+            self.core.pen = PENALTY;
+        }
         self.warm = s;
         self.core.y.iter_mut().for_each(|v| *v = 0.0);
-        self.core.pen = PENALTY;
     }
 
     fn set_multipliers(&mut self, y: &[f64]) {
         self.y_guess.clear();
         self.y_guess.extend_from_slice(y);
+    }
+
+    fn tuning(&self) -> Option<f64> {
+        Some(self.core.pen)
+    }
+
+    fn set_tuning(&mut self, t: f64) {
+        self.core.pen = t;
     }
 }
 
@@ -1411,6 +1576,14 @@ impl QpBackend for ActiveSetWithFallback {
 
     fn set_multipliers(&mut self, y: &[f64]) {
         self.fast.set_multipliers(y)
+    }
+
+    fn tuning(&self) -> Option<f64> {
+        self.fast.tuning()
+    }
+
+    fn set_tuning(&mut self, t: f64) {
+        self.fast.set_tuning(t)
     }
 }
 

@@ -108,6 +108,14 @@ pub trait QpBackend: Send {
     /// warm-start from them: the equality rows', then the inequality rows' (same order as
     /// the data).
     fn set_multipliers(&mut self, _y: &[f64]) {}
+    /// The backend's adaptive tuning after the last solve (the active-set backend's
+    /// equality penalty), for backends that carry one from solve to solve. Saved with the
+    /// working set so that a step solved again after a rollback starts from the same one.
+    fn tuning(&self) -> Option<f64> {
+        None
+    }
+    /// Start the next solve from this tuning (from [`QpBackend::tuning`]).
+    fn set_tuning(&mut self, _t: f64) {}
 }
 
 /// Setting a backend up failed (malformed data); distinct from a solve that does not converge.
@@ -635,6 +643,12 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
     fn set_multipliers(&mut self, y: &[f64]) {
         self.inner.set_multipliers(y)
     }
+    fn tuning(&self) -> Option<f64> {
+        self.inner.tuning()
+    }
+    fn set_tuning(&mut self, t: f64) {
+        self.inner.set_tuning(t)
+    }
 }
 
 /// A backend wrapper that records every QP it is given: the data of each setup and the
@@ -695,6 +709,12 @@ impl QpBackend for Recording {
     }
     fn set_multipliers(&mut self, y: &[f64]) {
         self.inner.set_multipliers(y)
+    }
+    fn tuning(&self) -> Option<f64> {
+        self.inner.tuning()
+    }
+    fn set_tuning(&mut self, t: f64) {
+        self.inner.set_tuning(t)
     }
 }
 

@@ -85,6 +85,7 @@ pub struct SolverState {
     y_pr: Option<Vec<f64>>,
     omit_change_once: bool,
     active_set: Option<Vec<i8>>,
+    qp_tuning: Option<f64>,
     switched: bool,
 }
 
@@ -198,6 +199,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             y_pr: self.y_pr.clone(),
             omit_change_once: self.omit_change_once,
             active_set: self.qp.active_set(),
+            qp_tuning: self.qp.tuning(),
             switched: self.switched,
         }
     }
@@ -211,6 +213,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.y_pr = s.y_pr;
         self.omit_change_once = s.omit_change_once;
         self.qp.set_active_set(s.active_set.unwrap_or_default());
+        if let Some(t) = s.qp_tuning {
+            self.qp.set_tuning(t);
+        }
         self.switched = s.switched;
     }
 
