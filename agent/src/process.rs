@@ -13,7 +13,7 @@ use nalgebra::SVector;
 use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
-/// [`Transport`] over an iceoryx2 [`Endpoint`]. Control and measurement messages that arrive
+/// [`Transport`] over an [`Endpoint`] (iceoryx2 or Zenoh). Control and measurement messages that arrive
 /// while the solver waits are queued for the process loop; a control message interrupts the
 /// wait so a step under an old topology is abandoned promptly.
 pub struct IpcTransport {
@@ -41,6 +41,8 @@ pub struct IpcTransport {
     /// Until when waits are short: a neighbour just subscribed to hands over what it sent
     /// before (its history) when it next wakes, without waking us.
     fresh_until: Instant,
+    /// The launcher's Zenoh session ended (a remote agent then stops).
+    pub launcher_gone: bool,
 }
 
 /// Wait slice while a new neighbour's history may be on its way.
@@ -84,6 +86,7 @@ impl IpcTransport {
             neighbours: Default::default(),
             last_sent: Instant::now(),
             fresh_until: Instant::now(),
+            launcher_gone: false,
             dropped: Default::default(),
         }
     }
@@ -113,6 +116,10 @@ impl IpcTransport {
 
     /// Move everything received into the queues.
     pub fn pump(&mut self) {
+        // Over Zenoh a launcher on another host cannot be watched as a parent.
+        if self.ep.departed().iter().any(|n| n == "launcher") {
+            self.launcher_gone = true;
+        }
         for (peer, bytes, m) in self.ep.drain() {
             let m = match m {
                 Ok(m) => m,
@@ -406,7 +413,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
             solve(&mut solver, &mut tr, h.step, &x, &mut current, &hello)?;
             continue;
         }
-        if parent.parent_gone() {
+        if parent.parent_gone() || tr.launcher_gone {
             tracing::error!(agent = id, "the launcher is gone; stopping");
             return Ok(());
         }

@@ -81,6 +81,7 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
             out: Some(dir.join(sub)),
             progress: false,
             record: false,
+            ..Default::default()
         };
         let (ip, _) = run_in_process(&sb, &opts("in-process"))?;
         let (mp, _) = run_processes(&sb, &opts("processes"), Arc::new(AtomicBool::new(false)))?;
@@ -188,6 +189,7 @@ pub fn scale(base: &Scenario, sizes: &[usize], steps: u32) -> anyhow::Result<Str
             out: Some(dir.join(format!("{n}"))),
             progress: false,
             record: false,
+            ..Default::default()
         };
         let shm = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let watch = {

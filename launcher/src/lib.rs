@@ -34,6 +34,21 @@ pub struct RunOptions {
     pub progress: bool,
     /// Record every message to `traffic.mcap` (process runs).
     pub record: bool,
+    /// Over what a process run's messages go, and which agents join from elsewhere.
+    pub network: Network,
+}
+
+/// The transport of a process run.
+#[derive(Debug, Clone, Default)]
+pub struct Network {
+    /// Zenoh instead of shared memory: the launcher is a Zenoh router listening on this
+    /// endpoint (`tcp/<ip>:<port>`; `None` with `zenoh`: a free port on loopback).
+    pub zenoh: bool,
+    /// The router's listen endpoint.
+    pub listen: Option<String>,
+    /// Agents the launcher does not start: they join from another host (or shell) with
+    /// `agent --connect <endpoint>` (Zenoh only).
+    pub remote_agents: Vec<u32>,
 }
 
 pub use multi::run_processes;

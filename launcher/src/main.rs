@@ -37,6 +37,18 @@ enum Command {
         /// (process runs; opens in Foxglove).
         #[arg(long, conflicts_with = "in_process")]
         record: bool,
+        /// What carries the messages between processes: shared memory (one host) or Zenoh
+        /// (TCP; agents may run on other hosts).
+        #[arg(long, default_value = "shm", value_parser = ["shm", "zenoh"], conflicts_with = "in_process")]
+        transport: String,
+        /// With Zenoh: the launcher's router listens here (default: a free port on
+        /// 127.0.0.1; `tcp/0.0.0.0:7447` to let other hosts in).
+        #[arg(long, value_name = "ENDPOINT")]
+        zenoh_listen: Option<String>,
+        /// With Zenoh: agents the launcher does not start; they join from elsewhere with the
+        /// command it prints (`agent ... --connect <endpoint>`).
+        #[arg(long, value_delimiter = ',', value_name = "IDS")]
+        remote_agents: Vec<u32>,
     },
     /// Remove agents from a live run (they leave at the next step boundary).
     Remove {
@@ -116,6 +128,7 @@ enum Command {
 }
 
 fn main() {
+    dyncoop_protocol::zenoh_link::configure_runtime();
     if let Err(e) = run() {
         // One readable line per cause; no backtrace for a user's mistake.
         eprintln!("error: {e:#}");
@@ -138,13 +151,25 @@ fn run() -> anyhow::Result<()> {
             out,
             qp_backend,
             record,
+            transport,
+            zenoh_listen,
+            remote_agents,
         } => {
             let s = load_with_backend(&scenario, qp_backend.as_deref())?;
+            let zenoh = transport == "zenoh";
+            if !zenoh && (zenoh_listen.is_some() || !remote_agents.is_empty()) {
+                anyhow::bail!("--zenoh-listen and --remote-agents need --transport zenoh");
+            }
             let opts = RunOptions {
                 steps,
                 out,
                 progress: true,
                 record,
+                network: dyncoop_launcher::Network {
+                    zenoh,
+                    listen: zenoh_listen,
+                    remote_agents,
+                },
             };
             let (summary, dir) = if in_process {
                 run_in_process(&s, &opts)?

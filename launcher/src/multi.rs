@@ -5,6 +5,7 @@ use crate::RunOptions;
 use anyhow::{bail, Context};
 use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
+use dyncoop_protocol::zenoh_link::ZenohSpec;
 use dyncoop_protocol::{now_us, AgentId, Control, Message, Payload, Scenario, TopologyCause};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -13,8 +14,39 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// Seconds the launcher waits for remote agents to join (they are started by hand).
+const REMOTE_JOIN_S: f64 = 300.0;
+
 /// Endpoint name through which `launcher remove` reaches a live launcher.
 pub const REMOTE: &str = "remote";
+
+/// How an agent ended: its process exited (a child), or it failed elsewhere (a remote
+/// agent whose session ended, or one that hung).
+enum Exit {
+    Process(std::process::ExitStatus),
+    Failed(String),
+}
+
+impl Exit {
+    fn success(&self) -> bool {
+        matches!(self, Exit::Process(s) if s.success())
+    }
+}
+
+impl std::fmt::Display for Exit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Exit::Process(s) => s.fmt(f),
+            Exit::Failed(why) => f.write_str(why),
+        }
+    }
+}
+
+/// A TCP port on loopback that nothing listens on now (for the Zenoh router).
+fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
+    Ok(l.local_addr()?.port())
+}
 
 /// The run id of a run folder (written into `run.json` by [`run_processes`]).
 pub fn read_run_id(dir: &Path) -> anyhow::Result<u64> {
@@ -191,6 +223,35 @@ pub fn run_processes(
         )?;
     }
     let mut ns = RunNamespace::for_scenario(run, s).with_secret(secret);
+    let net = &opts.network;
+    if let Some(&a) = net
+        .remote_agents
+        .iter()
+        .find(|a| !s.agent_ids().contains(a))
+    {
+        bail!(
+            "--remote-agents names agent {a}, which {} does not have",
+            s.name
+        );
+    }
+    if !net.remote_agents.is_empty() && !net.zenoh {
+        bail!("remote agents join over Zenoh: add --transport zenoh");
+    }
+    if net.zenoh {
+        let listen = match &net.listen {
+            Some(l) => l.clone(),
+            None => format!("tcp/127.0.0.1:{}", free_port()?),
+        };
+        ns = ns.with_zenoh(ZenohSpec::Router {
+            listen: vec![listen.clone()],
+        });
+        // For `launcher remove` and for agents joining from elsewhere.
+        std::fs::write(
+            dir.join("zenoh.json"),
+            serde_json::json!({ "listen": listen, "connect": ns.zenoh.as_ref().map(|z| z.local_connect()) })
+                .to_string(),
+        )?;
+    }
     let traffic = dir.join("traffic");
     if opts.record {
         std::fs::create_dir_all(&traffic)?;
@@ -398,8 +459,9 @@ fn supervise_inner(
         }
         sup.announce_scripted_events()?;
         sup.handle_remove_requests(inbox.requests)?;
-        sup.kill_hung();
+        sup.kill_hung()?;
         sup.reap()?;
+        sup.departures()?;
         sup.l.ep.wait(Duration::from_millis(100));
     }
 }
@@ -428,6 +490,9 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
         )?,
     );
     for a in ctx.s.agent_ids() {
+        if ctx.opts.network.remote_agents.contains(&a) {
+            continue;
+        }
         let args = vec![
             "--scenario".into(),
             scenario_path.display().to_string(),
@@ -443,6 +508,27 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
             spawn(dir, &bins.join("agent"), &args, &agent_name(a), &env)?,
         );
     }
+    if !ctx.opts.network.remote_agents.is_empty() {
+        let connect = match &ctx.ns.zenoh {
+            Some(ZenohSpec::Router { listen }) => listen.join(","),
+            _ => String::new(),
+        };
+        let mut text = format!(
+            "# Start each remote agent (on any host that reaches {connect}; replace an \
+             unspecified address by this host's) with the run's scenario and secret:\n"
+        );
+        for &a in &ctx.opts.network.remote_agents {
+            text += &format!(
+                "agent --scenario scenario.toml --id {a} --run {run} --log agent-{a}.log \
+                 --connect {connect} --secret-file run.secret\n"
+            );
+        }
+        std::fs::write(dir.join("remote-agents.txt"), &text)?;
+        eprintln!(
+            "{text}(also in {})",
+            dir.join("remote-agents.txt").display()
+        );
+    }
     // For tools and tests that need to signal a process of the run.
     let pids: BTreeMap<&String, u32> = children.iter().map(|(n, c)| (n, c.id())).collect();
     std::fs::write(dir.join("pids.json"), serde_json::to_string_pretty(&pids)?)?;
@@ -456,9 +542,22 @@ fn ready_barrier(
     children: &mut BTreeMap<String, Child>,
 ) -> anyhow::Result<()> {
     let mut ready: BTreeSet<String> = BTreeSet::new();
-    let deadline_s = ctx.s.runtime.deadline_s;
+    let mut expected: BTreeSet<String> = children.keys().cloned().collect();
+    expected.extend(
+        ctx.opts
+            .network
+            .remote_agents
+            .iter()
+            .map(|&a| agent_name(a)),
+    );
+    // Remote agents are started by hand: they get longer.
+    let deadline_s = if ctx.opts.network.remote_agents.is_empty() {
+        ctx.s.runtime.deadline_s
+    } else {
+        ctx.s.runtime.deadline_s.max(REMOTE_JOIN_S)
+    };
     let until = Instant::now() + Duration::from_secs_f64(deadline_s);
-    while ready.len() < children.len() {
+    while !expected.is_subset(&ready) {
         for (peer, _, m) in l.ep.drain() {
             if let Ok(Message {
                 payload: Payload::Ready,
@@ -479,10 +578,7 @@ fn ready_barrier(
         if Instant::now() > until {
             bail!(
                 "processes not ready within {deadline_s} s: {:?} missing",
-                children
-                    .keys()
-                    .filter(|k| !ready.contains(*k))
-                    .collect::<Vec<_>>()
+                expected.difference(&ready).collect::<Vec<_>>()
             );
         }
         l.ep.wait(Duration::from_millis(100));
@@ -649,23 +745,56 @@ impl Supervisor<'_, '_> {
         Ok(())
     }
 
-    /// Kill agents silent for half the deadline; [`Self::reap`] then handles them.
-    fn kill_hung(&mut self) {
-        for (&id, heard) in &self.last_heard {
-            if self.hung.contains(&id) || heard.elapsed() < self.silence {
+    /// Kill agents silent for half the deadline; [`Self::reap`] then handles them. A
+    /// remote agent cannot be killed from here: it fails at once (its neighbours then
+    /// re-solve without it, and it leaves when it hears its removal).
+    fn kill_hung(&mut self) -> anyhow::Result<()> {
+        let silent: Vec<AgentId> = self
+            .last_heard
+            .iter()
+            .filter(|&(id, heard)| !self.hung.contains(id) && heard.elapsed() >= self.silence)
+            .map(|(&id, _)| id)
+            .collect();
+        for id in silent {
+            let name = agent_name(id);
+            let remote = self.ctx.opts.network.remote_agents.contains(&id);
+            if !remote && !self.children.contains_key(&name) {
                 continue;
             }
-            if let Some(c) = self.children.get_mut(&agent_name(id)) {
-                tracing::warn!(
-                    agent = id,
-                    silent_s = heard.elapsed().as_secs_f64(),
-                    step = self.latest,
-                    "agent hung; killing it"
-                );
-                let _ = c.kill();
-                self.hung.insert(id);
+            tracing::warn!(
+                agent = id,
+                silent_s = self.last_heard[&id].elapsed().as_secs_f64(),
+                step = self.latest,
+                remote,
+                "agent hung; killing it"
+            );
+            self.hung.insert(id);
+            match self.children.get_mut(&name) {
+                Some(c) => {
+                    let _ = c.kill();
+                }
+                None => self.agent_exited(id, &name, Exit::Failed("hung".into()))?,
             }
         }
+        Ok(())
+    }
+
+    /// Remote agents whose Zenoh session ended (killed, crashed, cut off): failures like a
+    /// child's exit. The launcher's own children are reaped instead.
+    fn departures(&mut self) -> anyhow::Result<()> {
+        for name in self.l.ep.departed() {
+            let Some(id) = name
+                .strip_prefix("agent-")
+                .and_then(|i| i.parse::<AgentId>().ok())
+            else {
+                continue;
+            };
+            if self.ctx.opts.network.remote_agents.contains(&id) {
+                let why = "its Zenoh session ended (liveliness token gone)".to_string();
+                self.agent_exited(id, &name, Exit::Failed(why))?;
+            }
+        }
+        Ok(())
     }
 
     /// Failures: processes that exited without being told to.
@@ -698,7 +827,7 @@ impl Supervisor<'_, '_> {
                 return Err(self.plant_exited(status));
             }
             let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);
-            self.agent_exited(id, &name, status)?;
+            self.agent_exited(id, &name, Exit::Process(status))?;
         }
         Ok(())
     }
@@ -723,12 +852,7 @@ impl Supervisor<'_, '_> {
         )
     }
 
-    fn agent_exited(
-        &mut self,
-        id: AgentId,
-        name: &str,
-        status: std::process::ExitStatus,
-    ) -> anyhow::Result<()> {
+    fn agent_exited(&mut self, id: AgentId, name: &str, status: Exit) -> anyhow::Result<()> {
         let latest = self.latest;
         // A removed agent exits cleanly once its removal is in effect. One that dies
         // before (its removal pending, the step under way still waiting for it) is a
@@ -744,7 +868,7 @@ impl Supervisor<'_, '_> {
         if self.l.alive.iter().all(|&a| a == id) {
             bail!("the last agent ({name}) failed ({status})");
         }
-        tracing::warn!(agent = id, %status, step = latest, pending, "agent failed; re-forming the topology");
+        tracing::warn!(agent = id, status = %status, step = latest, pending, "agent failed; re-forming the topology");
         let epoch = self
             .l
             .announce(self.ctx.s, latest, &[id], TopologyCause::Failure)?;

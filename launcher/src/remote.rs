@@ -3,6 +3,7 @@
 use crate::multi::{read_run_id, REMOTE};
 use anyhow::{bail, Context};
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
+use dyncoop_protocol::zenoh_link::ZenohSpec;
 use dyncoop_protocol::{AgentId, Control, Message, Payload, TopologyCause};
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -25,7 +26,10 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
         .ok()
         .and_then(|t| dyncoop_protocol::ipc::parse_secret(&t))
         .with_context(|| format!("{} is missing or malformed", secret_file.display()))?;
-    let ns = RunNamespace::for_scenario(run, &scenario).with_secret(secret);
+    let mut ns = RunNamespace::for_scenario(run, &scenario).with_secret(secret);
+    if let Some(connect) = zenoh_connect(run_dir)? {
+        ns = ns.with_zenoh(ZenohSpec::Client { connect });
+    }
     let mut ep =
         Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
     ep.connect("launcher")?;
@@ -67,4 +71,21 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
         "the launcher of {} did not acknowledge the removal within 30 s",
         run_dir.display()
     )
+}
+
+/// The Zenoh router of a run over Zenoh (its `zenoh.json`), as reached from this host.
+pub fn zenoh_connect(run_dir: &Path) -> anyhow::Result<Option<Vec<String>>> {
+    let path = run_dir.join("zenoh.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
+    let connect = v["connect"]
+        .as_array()
+        .with_context(|| format!("{} has no \"connect\" list", path.display()))?
+        .iter()
+        .filter_map(|e| e.as_str().map(str::to_string))
+        .collect();
+    Ok(Some(connect))
 }

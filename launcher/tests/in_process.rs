@@ -37,6 +37,7 @@ fn check_run(s: &Scenario, steps: u32) {
             out: Some(dir.clone()),
             progress: false,
             record: false,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -129,6 +130,7 @@ fn narrow_path_short_in_process_works() {
             out: Some(dir.clone()),
             progress: false,
             record: false,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -184,6 +186,7 @@ fn quadrotors_short_in_process_works() {
             out: Some(dir.clone()),
             progress: false,
             record: false,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -256,6 +259,7 @@ fn short_scenarios_match_their_golden_trajectories_works() {
                 out: Some(dir.clone()),
                 progress: false,
                 record: false,
+                ..Default::default()
             },
         )
         .unwrap();

@@ -688,3 +688,134 @@ fn ctrl_c_to_the_group_is_an_interruption_not_a_failure_works() {
     assert!(s["error"].as_str().unwrap().contains("interrupted"), "{s}");
     assert!(s["steps_done"].as_u64().unwrap() >= 3, "{s}");
 }
+
+/// Median step time of a finished run.
+fn median_step(dir: &Path) -> f64 {
+    let mut t: Vec<f64> = summary(dir)["per_step"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["wall_time_s"].as_f64().unwrap())
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+/// The same run over Zenoh (the launcher a router on loopback, every process its client)
+/// is bit-identical to shared memory, and `launcher remove` finds the router too.
+#[test]
+fn zenoh_transport_matches_shared_memory_works() {
+    let (file, dir) = light_scenario("zenoh", 18, true);
+    run(&file, &dir.join("shm"), &[]);
+    run(&file, &dir.join("zenoh"), &["--transport", "zenoh"]);
+    let a = std::fs::read(dir.join("shm/trajectories.csv")).unwrap();
+    let b = std::fs::read(dir.join("zenoh/trajectories.csv")).unwrap();
+    assert!(a == b, "Zenoh and shared-memory trajectories differ");
+    assert!(dir.join("zenoh/zenoh.json").exists());
+    assert_eq!(
+        summary(&dir.join("zenoh"))["dropped_messages"],
+        serde_json::json!({})
+    );
+    // A figure, not a check: the machine is shared.
+    println!(
+        "median step: shared memory {:.3} s, Zenoh {:.3} s",
+        median_step(&dir.join("shm")),
+        median_step(&dir.join("zenoh"))
+    );
+    // A removal on command reaches the launcher over Zenoh.
+    let (file, dir) = light_scenario("zenoh-remove", 10, false);
+    let out = dir.join("run");
+    let mut child = run_cmd(&file, &out)
+        .args(["--transport", "zenoh"])
+        .spawn()
+        .unwrap();
+    wait_for_steps(&out, 3, &mut child);
+    let ok = launcher(&["remove", "--run", out.to_str().unwrap(), "5"])
+        .status()
+        .unwrap();
+    assert!(ok.success(), "launcher remove over Zenoh failed");
+    assert!(wait(child, "launcher run over Zenoh").success());
+    assert_eq!(summary(&out)["events"][0]["kind"], "remove (command)");
+}
+
+/// Start agent `id` of the live run `out` as its `remote-agents.txt` says, from a folder
+/// of its own ("another host": only the scenario and the secret are copied over).
+fn start_remote_agent(out: &Path, host: &Path, id: u32) -> Child {
+    std::fs::create_dir_all(host).unwrap();
+    for f in ["scenario.toml", "run.secret"] {
+        std::fs::copy(out.join(f), host.join(f)).unwrap();
+    }
+    let text = std::fs::read_to_string(out.join("remote-agents.txt")).unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("agent ") && l.contains(&format!("--id {id} ")))
+        .unwrap_or_else(|| panic!("no command for agent {id} in {text}"));
+    let agent = Path::new(env!("CARGO_BIN_EXE_launcher")).with_file_name("agent");
+    Command::new(agent)
+        .args(line.split_whitespace().skip(1))
+        .current_dir(host)
+        .stderr(std::fs::File::create(host.join(format!("agent-{id}.stderr"))).unwrap())
+        .spawn()
+        .unwrap()
+}
+
+/// Two "hosts" on one machine: the launcher starts the plant and agents 1, 3, 5, and
+/// agents 2 and 4 join from their own folders through the router's TCP endpoint, as on
+/// another host. The run matches shared memory bit for bit. Then a remote agent killed
+/// with SIGKILL is survived: its Zenoh session ends, the launcher sees its liveliness
+/// token go and re-forms the topology.
+#[test]
+fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
+    let (file, dir) = light_scenario("remote", 6, false);
+    run(&file, &dir.join("shm"), &[]);
+    let out = dir.join("zenoh");
+    let mut launch = run_cmd(&file, &out)
+        .args(["--transport", "zenoh", "--remote-agents", "2,4"])
+        .spawn()
+        .unwrap();
+    let until = Instant::now() + WATCHDOG;
+    while !out.join("remote-agents.txt").exists() {
+        assert!(Instant::now() < until, "no remote-agents.txt");
+        assert!(
+            launch.try_wait().unwrap().is_none(),
+            "launcher exited early"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let remote: Vec<Child> = [2, 4]
+        .iter()
+        .map(|&a| start_remote_agent(&out, &dir.join(format!("host-b-{a}")), a))
+        .collect();
+    assert!(wait(launch, "launcher run with remote agents").success());
+    for r in remote {
+        assert!(wait(r, "remote agent").success(), "a remote agent failed");
+    }
+    let a = std::fs::read(dir.join("shm/trajectories.csv")).unwrap();
+    let b = std::fs::read(out.join("trajectories.csv")).unwrap();
+    assert!(
+        a == b,
+        "the run with remote agents differs from shared memory"
+    );
+
+    let (file, dir) = light_scenario("remote-kill", 12, false);
+    let out = dir.join("run");
+    let mut launch = run_cmd(&file, &out)
+        .args(["--transport", "zenoh", "--remote-agents", "3"])
+        .spawn()
+        .unwrap();
+    while !out.join("remote-agents.txt").exists() {
+        assert!(Instant::now() < until, "no remote-agents.txt");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut agent = start_remote_agent(&out, &dir.join("host-b"), 3);
+    wait_for_steps(&out, 4, &mut launch);
+    agent.kill().unwrap();
+    let _ = agent.wait();
+    assert!(wait(launch, "launcher run with a killed remote agent").success());
+    let s = summary(&out);
+    let f = &s["failures"][0];
+    assert_eq!(f["agent"], 3, "summary names the failure: {s}");
+    assert!(f["status"].as_str().unwrap().contains("Zenoh"), "{s}");
+    assert_survivors(&out, &[1, 2, 4, 5], 12);
+    assert_no_step_waited_out(&out, &[1, 2, 4, 5]);
+}

@@ -48,7 +48,13 @@ pub struct RunNamespace {
     pub buffer: usize,
     /// Where each endpoint records what it sends and receives (`launcher run --record`).
     pub record_dir: Option<std::path::PathBuf>,
+    /// The run's messages go over Zenoh instead of shared memory (`--transport zenoh`).
+    pub zenoh: Option<crate::zenoh_link::ZenohSpec>,
 }
+
+/// The environment variable that tells a run's processes to use Zenoh, and the router's
+/// endpoints (comma-separated, e.g. `tcp/127.0.0.1:7447`).
+pub const ZENOH_ENV: &str = "DYNCOOP_ZENOH_CONNECT";
 
 /// The environment variable that tells a run's processes to record their traffic, and
 /// where (a folder; each process writes `<name>.jsonl` there).
@@ -161,25 +167,46 @@ impl RunNamespace {
             secret: [0; 16],
             buffer: BUFFER,
             record_dir: None,
+            zenoh: None,
         }
     }
 
     /// The same namespace with what the launcher hands its children in the environment:
-    /// the run's secret (required) and whether to record traffic ([`RECORD_ENV`]).
+    /// the run's secret (required), whether to record traffic ([`RECORD_ENV`]) and
+    /// whether to use Zenoh, through which router ([`ZENOH_ENV`]).
     pub fn with_env(mut self) -> Result<Self, IpcError> {
         self.secret = secret_from_env()?;
         self.record_dir = std::env::var_os(RECORD_ENV).map(std::path::PathBuf::from);
+        if let Ok(v) = std::env::var(ZENOH_ENV) {
+            self.zenoh = Some(crate::zenoh_link::ZenohSpec::Client {
+                connect: v.split(',').map(|e| e.trim().to_string()).collect(),
+            });
+        }
         Ok(self)
     }
 
-    /// The environment that hands this namespace's secret and recording to a child
-    /// process, which takes it up with [`with_env`](Self::with_env).
+    /// The environment that hands this namespace's secret, recording and Zenoh router to
+    /// a child process, which takes it up with [`with_env`](Self::with_env).
     pub fn child_env(&self) -> Vec<(&'static str, String)> {
         let mut env = vec![(SECRET_ENV, secret_hex(&self.secret))];
         if let Some(d) = &self.record_dir {
             env.push((RECORD_ENV, d.display().to_string()));
         }
+        if let Some(z) = &self.zenoh {
+            env.push((ZENOH_ENV, z.local_connect().join(",")));
+        }
         env
+    }
+
+    /// The same namespace over Zenoh.
+    pub fn with_zenoh(mut self, spec: crate::zenoh_link::ZenohSpec) -> Self {
+        self.zenoh = Some(spec);
+        self
+    }
+
+    /// The run's Zenoh key prefix.
+    pub fn run_key(&self) -> String {
+        format!("dyncoop/{}", self.prefix.trim_end_matches('_'))
     }
 
     /// The same namespace, recording every endpoint's traffic into `dir`.
@@ -287,6 +314,7 @@ impl RunNamespace {
             secret: [0; 16],
             buffer: BUFFER,
             record_dir: None,
+            zenoh: None,
         }
     }
 
@@ -386,27 +414,164 @@ impl DropCounter {
     }
 }
 
-/// One process's endpoint.
+/// One process's endpoint: the run's secret on every message, the recording, and a link
+/// that carries the bytes — iceoryx2's shared memory, or Zenoh
+/// ([`crate::zenoh_link`]) when the run's namespace says so.
 pub struct Endpoint {
     name: String,
-    node: Node<ipc::Service>,
-    publisher: Publisher<ipc::Service, [u8], ()>,
-    listener: Listener<ipc::Service>,
-    subscribers: BTreeMap<String, Subscriber<ipc::Service, [u8], ()>>,
-    notifiers: BTreeMap<String, Notifier<ipc::Service>>,
+    link: Link,
     /// Prefixed to every message sent, required of every message received.
     secret: Secret,
-    /// Subscriber buffer size.
-    buffer: usize,
     /// Records the traffic, if the run does.
     recorder: Option<Recorder>,
     /// Bytes sent and received, for the traffic log.
     pub bytes_sent: u64,
 }
 
+// One per process: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
+enum Link {
+    Shm(ShmLink),
+    Zenoh(crate::zenoh_link::ZenohLink),
+}
+
 impl Endpoint {
     /// Create the endpoint `name` (e.g. `agent-3`, `plant`, `launcher`) in `ns`.
     pub fn new(ns: &RunNamespace, name: &str) -> Result<Self, IpcError> {
+        let link = match &ns.zenoh {
+            Some(z) => Link::Zenoh(crate::zenoh_link::ZenohLink::new(ns.run_key(), z, name)?),
+            None => Link::Shm(ShmLink::new(ns, name)?),
+        };
+        Ok(Self {
+            name: name.to_string(),
+            link,
+            secret: ns.secret,
+            recorder: match &ns.record_dir {
+                Some(d) => Some(Recorder::create(d, name)?),
+                None => None,
+            },
+            bytes_sent: 0,
+        })
+    }
+
+    /// This endpoint's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Subscribe to `peer`'s messages and be able to wake it.
+    pub fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
+        match &mut self.link {
+            Link::Shm(l) => l.connect(peer),
+            Link::Zenoh(l) => l.connect(peer),
+        }
+    }
+
+    /// Publish `msg` once and wake the endpoints in `wake`. Returns the encoded size.
+    pub fn send(&mut self, msg: &Message, wake: &[&str]) -> Result<usize, IpcError> {
+        let mut bytes = self.secret.to_vec();
+        bytes.extend_from_slice(&encode(msg));
+        match &mut self.link {
+            Link::Shm(l) => l.send(&bytes, wake)?,
+            Link::Zenoh(l) => l.send(bytes.clone(), wake)?,
+        }
+        if let Some(r) = self.recorder.as_mut() {
+            r.record("send", wake, msg);
+        }
+        self.bytes_sent += bytes.len() as u64;
+        Ok(bytes.len())
+    }
+
+    /// Stop hearing `peer` (a neighbour no longer).
+    pub fn disconnect(&mut self, peer: &str) {
+        match &mut self.link {
+            Link::Shm(l) => l.disconnect(peer),
+            Link::Zenoh(l) => l.disconnect(peer),
+        }
+    }
+
+    /// Whether `peer` is heard.
+    pub fn is_connected(&self, peer: &str) -> bool {
+        match &self.link {
+            Link::Shm(l) => l.subscribers.contains_key(peer),
+            Link::Zenoh(l) => l.is_connected(peer),
+        }
+    }
+
+    /// Wake `peer` without a message.
+    pub fn wake(&self, peer: &str) {
+        match &self.link {
+            Link::Shm(l) => l.wake(peer),
+            Link::Zenoh(l) => l.wake(peer),
+        }
+    }
+
+    /// Everything received so far, without waiting: `(peer, bytes, message or decode error)`.
+    pub fn drain(&mut self) -> Vec<(String, usize, Result<Message, crate::DecodeError>)> {
+        let mut out = Vec::new();
+        let secret = self.secret;
+        let recorder = &mut self.recorder;
+        let mut take = |peer: &str, p: &[u8]| {
+            let m = match p.split_at_checked(secret.len()) {
+                Some((s, body)) if s == secret => decode(body),
+                _ => Err(crate::DecodeError::Unauthenticated),
+            };
+            if let (Some(r), Ok(m)) = (recorder.as_mut(), &m) {
+                r.record("recv", &[peer], m);
+            }
+            out.push((peer.to_string(), p.len(), m));
+        };
+        match &mut self.link {
+            Link::Shm(l) => l.drain(&mut take),
+            Link::Zenoh(l) => l.drain(&mut take),
+        }
+        out
+    }
+
+    /// Endpoints of the run that went away since the last call, as far as the link can
+    /// tell: Zenoh's liveliness tokens vanish with their process, also on another host.
+    /// (Shared memory reports none: its processes are the launcher's children, which it
+    /// reaps.)
+    pub fn departed(&mut self) -> Vec<String> {
+        match &mut self.link {
+            Link::Shm(_) => Vec::new(),
+            Link::Zenoh(l) => l.departed(),
+        }
+    }
+
+    /// Block until woken or `timeout` passes (no busy waiting). Returns whether woken.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        match &self.link {
+            Link::Shm(l) => l.wait(timeout),
+            Link::Zenoh(l) => l.wait(timeout),
+        }
+    }
+
+    /// Wait until `until`, woken early by a notification. Returns false if the time is up.
+    pub fn wait_until(&self, until: Instant) -> bool {
+        let left = until.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return false;
+        }
+        self.wait(left);
+        Instant::now() < until
+    }
+}
+
+/// The shared-memory link: the publish-subscribe service `data/<name>` and the event
+/// service `event/<name>` per endpoint.
+struct ShmLink {
+    node: Node<ipc::Service>,
+    publisher: Publisher<ipc::Service, [u8], ()>,
+    listener: Listener<ipc::Service>,
+    subscribers: BTreeMap<String, Subscriber<ipc::Service, [u8], ()>>,
+    notifiers: BTreeMap<String, Notifier<ipc::Service>>,
+    /// Subscriber buffer size.
+    buffer: usize,
+}
+
+impl ShmLink {
+    fn new(ns: &RunNamespace, name: &str) -> Result<Self, IpcError> {
         ns.install_global_config();
         // Also after a clean-up removed the folder that the configuration went into.
         ns.private_root().map_err(err("namespace folder"))?;
@@ -435,29 +600,16 @@ impl Endpoint {
             .map_err(err("event service"))?;
         let listener = ev.listener_builder().create().map_err(err("listener"))?;
         Ok(Self {
-            name: name.to_string(),
             node,
             publisher,
             listener,
             subscribers: BTreeMap::new(),
             notifiers: BTreeMap::new(),
-            secret: ns.secret,
             buffer: ns.buffer,
-            recorder: match &ns.record_dir {
-                Some(d) => Some(Recorder::create(d, name)?),
-                None => None,
-            },
-            bytes_sent: 0,
         })
     }
 
-    /// This endpoint's name.
-    pub fn name(&self) -> &str {
-        &self.name
-    }
-
-    /// Subscribe to `peer`'s messages and be able to wake it.
-    pub fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
+    fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
         if self.subscribers.contains_key(peer) {
             return Ok(());
         }
@@ -484,64 +636,36 @@ impl Endpoint {
         Ok(())
     }
 
-    /// Publish `msg` once and wake the endpoints in `wake`. Returns the encoded size.
-    pub fn send(&mut self, msg: &Message, wake: &[&str]) -> Result<usize, IpcError> {
-        let mut bytes = self.secret.to_vec();
-        bytes.extend_from_slice(&encode(msg));
+    fn send(&mut self, bytes: &[u8], wake: &[&str]) -> Result<(), IpcError> {
         let sample = self
             .publisher
             .loan_slice_uninit(bytes.len())
             .map_err(err("loan"))?;
-        let sample = sample.write_from_slice(&bytes);
+        let sample = sample.write_from_slice(bytes);
         sample.send().map_err(err("send"))?;
-        if let Some(r) = self.recorder.as_mut() {
-            r.record("send", wake, msg);
-        }
         for w in wake {
-            if let Some(n) = self.notifiers.get(*w) {
-                // A peer that is gone cannot be woken; its departure is handled elsewhere.
-                let _ = n.notify();
-            }
+            self.wake(w);
         }
-        self.bytes_sent += bytes.len() as u64;
-        Ok(bytes.len())
+        Ok(())
     }
 
-    /// Stop hearing `peer` (a neighbour no longer).
-    pub fn disconnect(&mut self, peer: &str) {
+    fn disconnect(&mut self, peer: &str) {
         self.subscribers.remove(peer);
         self.notifiers.remove(peer);
     }
 
-    /// Whether `peer` is heard.
-    pub fn is_connected(&self, peer: &str) -> bool {
-        self.subscribers.contains_key(peer)
-    }
-
-    /// Wake `peer` without a message.
-    pub fn wake(&self, peer: &str) {
+    fn wake(&self, peer: &str) {
         if let Some(n) = self.notifiers.get(peer) {
+            // A peer that is gone cannot be woken; its departure is handled elsewhere.
             let _ = n.notify();
         }
     }
 
-    /// Everything received so far, without waiting: `(peer, bytes, message or decode error)`.
-    pub fn drain(&mut self) -> Vec<(String, usize, Result<Message, crate::DecodeError>)> {
-        let mut out = Vec::new();
+    fn drain(&mut self, take: &mut dyn FnMut(&str, &[u8])) {
         for (peer, sub) in &self.subscribers {
             loop {
                 match sub.receive() {
-                    Ok(Some(sample)) => {
-                        let p = sample.payload();
-                        let m = match p.split_at_checked(self.secret.len()) {
-                            Some((s, body)) if s == self.secret => decode(body),
-                            _ => Err(crate::DecodeError::Unauthenticated),
-                        };
-                        if let (Some(r), Ok(m)) = (self.recorder.as_mut(), &m) {
-                            r.record("recv", &[peer.as_str()], m);
-                        }
-                        out.push((peer.clone(), p.len(), m));
-                    }
+                    Ok(Some(sample)) => take(peer, sample.payload()),
                     Ok(None) => break,
                     Err(e) => {
                         tracing::warn!(peer = %peer, error = ?e, "receive failed");
@@ -550,11 +674,9 @@ impl Endpoint {
                 }
             }
         }
-        out
     }
 
-    /// Block until woken or `timeout` passes (no busy waiting). Returns whether woken.
-    pub fn wait(&self, timeout: Duration) -> bool {
+    fn wait(&self, timeout: Duration) -> bool {
         // Hand the history to subscribers that connected since the last message (a new
         // neighbour waiting for our plan wakes us right after it connects).
         let _ = self.publisher.update_connections();
@@ -568,16 +690,6 @@ impl Endpoint {
         // Consume everything pending so the next wait blocks again.
         let _ = self.listener.try_wait(|_| woken = true);
         woken
-    }
-
-    /// Wait until `until`, woken early by a notification. Returns false if the time is up.
-    pub fn wait_until(&self, until: Instant) -> bool {
-        let left = until.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return false;
-        }
-        self.wait(left);
-        Instant::now() < until
     }
 }
 

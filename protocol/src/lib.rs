@@ -10,6 +10,7 @@ pub mod ipc;
 pub mod logging;
 pub mod messages;
 pub mod scenario;
+pub mod zenoh_link;
 
 pub use messages::*;
 pub use scenario::{Scenario, ScenarioError};

@@ -21,10 +21,28 @@ struct Args {
     /// JSON-lines log file (filter with RUST_LOG; `traffic=debug` logs every message).
     #[arg(long)]
     log: PathBuf,
+    /// Join a run over Zenoh through the launcher's router at this endpoint
+    /// (`tcp/<host>:<port>`; an agent started by hand on another host).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Option<String>,
+    /// The run's secret (its `run.secret`), for an agent started by hand; the launcher
+    /// hands it to the agents it starts in the environment.
+    #[arg(long, value_name = "FILE")]
+    secret_file: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
+    dyncoop_protocol::zenoh_link::configure_runtime();
     let a = Args::parse();
+    // What the launcher would have put into the environment (read once it starts).
+    if let Some(c) = &a.connect {
+        std::env::set_var(dyncoop_protocol::ipc::ZENOH_ENV, c);
+    }
+    if let Some(f) = &a.secret_file {
+        let text = std::fs::read_to_string(f)
+            .map_err(|e| anyhow::anyhow!("cannot read the secret {}: {e}", f.display()))?;
+        std::env::set_var(dyncoop_protocol::ipc::SECRET_ENV, text.trim());
+    }
     dyncoop_protocol::logging::init_json(&a.log)
         .map_err(|e| anyhow::anyhow!("cannot open log {}: {e}", a.log.display()))?;
     let s = Scenario::load(&a.scenario)?;

@@ -1,0 +1,374 @@
+//! The Zenoh link of an [`Endpoint`](crate::ipc::Endpoint): the same messages (secret,
+//! header, encoding) as over shared memory, carried by Zenoh, so that processes of a run
+//! may sit on different hosts.
+//!
+//! The launcher's endpoint is a Zenoh router listening on a TCP endpoint; every other
+//! process is a client of it. Under the run's key `dyncoop/<run>`:
+//! - `data/<name>`: what endpoint `name` publishes (a subscriber per peer it hears);
+//! - `wake/<name>`: empty puts that wake `name`'s [`wait`](ZenohLink::wait);
+//! - `history/<name>`: a queryable with `name`'s last [`HISTORY`] messages, which a new
+//!   subscriber fetches (as iceoryx2's publisher history hands them to late subscribers);
+//! - `alive/<name>`: `name`'s liveliness token, which vanishes when its process ends,
+//!   also when it is killed or its host is cut off ([`ZenohLink::departed`]).
+//!
+//! Every message carries a sequence number in its Zenoh attachment, so that one that
+//! arrives both live and from the history is delivered once.
+
+use crate::ipc::IpcError;
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+/// Messages an endpoint keeps for subscribers that come later (as the shared-memory
+/// publishers' history).
+pub const HISTORY: usize = 8;
+
+/// How an endpoint reaches the run's Zenoh network.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ZenohSpec {
+    /// The launcher: a router listening on these Zenoh endpoints (`tcp/<ip>:<port>`).
+    Router {
+        /// Listen endpoints.
+        listen: Vec<String>,
+    },
+    /// Every other process: a client of the router at these endpoints.
+    Client {
+        /// Router endpoints.
+        connect: Vec<String>,
+    },
+}
+
+impl ZenohSpec {
+    /// The endpoints a process on the launcher's host connects to, for a router spec:
+    /// an unspecified listen address (`0.0.0.0`) is reached on loopback.
+    pub fn local_connect(&self) -> Vec<String> {
+        match self {
+            ZenohSpec::Router { listen } => listen
+                .iter()
+                .map(|l| l.replace("/0.0.0.0:", "/127.0.0.1:"))
+                .collect(),
+            ZenohSpec::Client { connect } => connect.clone(),
+        }
+    }
+}
+
+/// Zenoh's thread pool for a process of a run: one worker for everything. Zenoh's default
+/// pools (five, with several threads each) make a message's round trip through the router
+/// 60–350 µs on two shared cores; on one worker it is ~25 µs, and a run's callbacks only
+/// queue bytes. Call first thing in `main`, before any thread exists (it sets the
+/// environment variable Zenoh reads); a value the user set is kept.
+pub fn configure_runtime() {
+    const VAR: &str = "ZENOH_RUNTIME";
+    if std::env::var_os(VAR).is_none() {
+        std::env::set_var(
+            VAR,
+            "(app: (worker_threads: 1, max_blocking_threads: 1), acc: (handover: app), \
+             tx: (handover: app), rx: (handover: app), net: (handover: app))",
+        );
+    }
+}
+
+fn zerr<E: std::fmt::Display>(what: &'static str) -> impl Fn(E) -> IpcError {
+    move |e| IpcError {
+        what,
+        detail: e.to_string(),
+    }
+}
+
+/// What the callbacks hand to the endpoint's thread.
+#[derive(Default)]
+struct Inbox {
+    /// `(peer, sequence number, bytes)` in arrival order.
+    items: VecDeque<(String, u64, Vec<u8>)>,
+    /// Sequence numbers delivered per peer (recent ones only), against duplicates.
+    seen: BTreeMap<String, BTreeSet<u64>>,
+    /// A wake (or message) arrived since the last wait.
+    woken: bool,
+    /// Endpoints whose liveliness token vanished, not yet reported.
+    departed: Vec<String>,
+}
+
+type Shared = Arc<(Mutex<Inbox>, Condvar)>;
+
+/// The last messages sent, with their sequence numbers (the history queryable's answer).
+type History = Arc<Mutex<VecDeque<(u64, Vec<u8>)>>>;
+
+fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
+    let (m, cv) = &**shared;
+    let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
+    let seen = inbox.seen.entry(peer.to_string()).or_default();
+    if !seen.insert(seq) {
+        return;
+    }
+    // Only the last few matter: a duplicate comes from the history, which is short.
+    while seen.len() > 4 * HISTORY {
+        seen.pop_first();
+    }
+    inbox.items.push_back((peer.to_string(), seq, bytes));
+    inbox.woken = true;
+    cv.notify_all();
+}
+
+fn seq_of(attachment: Option<&zenoh::bytes::ZBytes>) -> Option<u64> {
+    let b = attachment?.to_bytes();
+    Some(u64::from_le_bytes(b.as_ref().try_into().ok()?))
+}
+
+/// One endpoint's Zenoh session and declarations.
+pub struct ZenohLink {
+    session: zenoh::Session,
+    key: String,
+    name: String,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    seq: u64,
+    history: History,
+    subscribers: BTreeMap<String, zenoh::pubsub::Subscriber<()>>,
+    shared: Shared,
+    _queryable: zenoh::query::Queryable<()>,
+    _wake: zenoh::pubsub::Subscriber<()>,
+    _alive: zenoh::liveliness::LivelinessToken,
+    _watch: zenoh::pubsub::Subscriber<()>,
+}
+
+impl ZenohLink {
+    /// Open endpoint `name`'s session in the run under key `key` (`dyncoop/<run>`).
+    pub fn new(key: String, spec: &ZenohSpec, name: &str) -> Result<Self, IpcError> {
+        let session = zenoh::open(config(spec)?)
+            .wait()
+            .map_err(zerr("zenoh session"))?;
+        let publisher = session
+            .declare_publisher(format!("{key}/data/{name}"))
+            .wait()
+            .map_err(zerr("zenoh publisher"))?;
+        let shared: Shared = Arc::default();
+        let history: History = Arc::default();
+        // Replies are sent from a thread of their own: a callback runs on Zenoh's single
+        // worker (see [`configure_runtime`]), and a reply waited for there never goes out.
+        let (queries, pending) = std::sync::mpsc::channel::<zenoh::query::Query>();
+        let hist = history.clone();
+        std::thread::Builder::new()
+            .name(format!("history-{name}"))
+            .spawn(move || {
+                // Ends when the queryable (and with it the sender) is dropped.
+                for q in pending {
+                    let items: Vec<(u64, Vec<u8>)> = hist
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .iter()
+                        .cloned()
+                        .collect();
+                    for (seq, b) in items {
+                        let _ = q
+                            .reply(q.key_expr().clone(), b)
+                            .attachment(seq.to_le_bytes().to_vec())
+                            .wait();
+                    }
+                }
+            })
+            .map_err(zerr("history thread"))?;
+        let queries = Mutex::new(queries);
+        let queryable = session
+            .declare_queryable(format!("{key}/history/{name}"))
+            .callback(move |q| {
+                let _ = queries.lock().unwrap_or_else(|e| e.into_inner()).send(q);
+            })
+            .wait()
+            .map_err(zerr("zenoh queryable"))?;
+        let sh = shared.clone();
+        let wake = session
+            .declare_subscriber(format!("{key}/wake/{name}"))
+            .callback(move |_| {
+                let (m, cv) = &*sh;
+                m.lock().unwrap_or_else(|e| e.into_inner()).woken = true;
+                cv.notify_all();
+            })
+            .wait()
+            .map_err(zerr("zenoh wake subscriber"))?;
+        let alive = session
+            .liveliness()
+            .declare_token(format!("{key}/alive/{name}"))
+            .wait()
+            .map_err(zerr("zenoh liveliness token"))?;
+        let sh = shared.clone();
+        let prefix = format!("{key}/alive/");
+        let watch = session
+            .liveliness()
+            .declare_subscriber(format!("{key}/alive/*"))
+            .callback(move |s| {
+                if s.kind() == SampleKind::Delete {
+                    let who = s
+                        .key_expr()
+                        .as_str()
+                        .trim_start_matches(&prefix)
+                        .to_string();
+                    let (m, cv) = &*sh;
+                    let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
+                    inbox.departed.push(who);
+                    inbox.woken = true;
+                    cv.notify_all();
+                }
+            })
+            .wait()
+            .map_err(zerr("zenoh liveliness subscriber"))?;
+        Ok(Self {
+            session,
+            key,
+            name: name.to_string(),
+            publisher,
+            seq: 0,
+            history,
+            subscribers: BTreeMap::new(),
+            shared,
+            _queryable: queryable,
+            _wake: wake,
+            _alive: alive,
+            _watch: watch,
+        })
+    }
+
+    /// Hear `peer`: subscribe to its messages, then fetch the ones it sent before.
+    pub fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
+        if self.subscribers.contains_key(peer) {
+            return Ok(());
+        }
+        let sh = self.shared.clone();
+        let who = peer.to_string();
+        let sub = self
+            .session
+            .declare_subscriber(format!("{}/data/{peer}", self.key))
+            .callback(move |s| match seq_of(s.attachment()) {
+                Some(seq) => push(&sh, &who, seq, s.payload().to_bytes().into_owned()),
+                None => tracing::warn!(peer = %who, "zenoh sample without a sequence number"),
+            })
+            .wait()
+            .map_err(zerr("zenoh subscriber"))?;
+        self.subscribers.insert(peer.to_string(), sub);
+        let sh = self.shared.clone();
+        let who = peer.to_string();
+        self.session
+            .get(format!("{}/history/{peer}", self.key))
+            .callback(move |reply| {
+                if let Ok(s) = reply.result() {
+                    if let Some(seq) = seq_of(s.attachment()) {
+                        push(&sh, &who, seq, s.payload().to_bytes().into_owned());
+                    }
+                }
+            })
+            // The replies share one key: consolidated (the default) only the last would come.
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(zerr("zenoh history query"))?;
+        Ok(())
+    }
+
+    /// Publish `bytes` and wake the endpoints in `wake` (a subscriber's callback already
+    /// wakes it; the explicit wake is for peers that wait for a wake alone).
+    pub fn send(&mut self, bytes: Vec<u8>, _wake: &[&str]) -> Result<(), IpcError> {
+        self.seq += 1;
+        {
+            let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
+            if h.len() == HISTORY {
+                h.pop_front();
+            }
+            h.push_back((self.seq, bytes.clone()));
+        }
+        self.publisher
+            .put(bytes)
+            .attachment(self.seq.to_le_bytes().to_vec())
+            .wait()
+            .map_err(zerr("zenoh put"))
+    }
+
+    /// Stop hearing `peer`.
+    pub fn disconnect(&mut self, peer: &str) {
+        if let Some(s) = self.subscribers.remove(peer) {
+            let _ = s.undeclare().wait();
+        }
+    }
+
+    /// Whether `peer` is heard.
+    pub fn is_connected(&self, peer: &str) -> bool {
+        self.subscribers.contains_key(peer)
+    }
+
+    /// Wake `peer` without a message.
+    pub fn wake(&self, peer: &str) {
+        let _ = self
+            .session
+            .put(format!("{}/wake/{peer}", self.key), Vec::<u8>::new())
+            .wait();
+    }
+
+    /// Hand everything received so far to `take`, in arrival order.
+    pub fn drain(&mut self, take: &mut dyn FnMut(&str, &[u8])) {
+        let items = {
+            let (m, _) = &*self.shared;
+            std::mem::take(&mut m.lock().unwrap_or_else(|e| e.into_inner()).items)
+        };
+        for (peer, _, bytes) in items {
+            // A message of a peer no longer heard (it was in flight) is not delivered.
+            if self.subscribers.contains_key(&peer) {
+                take(&peer, &bytes);
+            }
+        }
+    }
+
+    /// Endpoints whose liveliness token vanished since the last call (this one's never).
+    pub fn departed(&mut self) -> Vec<String> {
+        let (m, _) = &*self.shared;
+        let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
+        let mut out = std::mem::take(&mut inbox.departed);
+        out.retain(|n| *n != self.name);
+        out
+    }
+
+    /// Block until woken (a message, a wake, a departure) or `timeout` passes.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let (m, cv) = &*self.shared;
+        let inbox = m.lock().unwrap_or_else(|e| e.into_inner());
+        let (mut inbox, _) = cv
+            .wait_timeout_while(inbox, timeout, |i| !i.woken && i.items.is_empty())
+            .unwrap_or_else(|e| e.into_inner());
+        let woken = inbox.woken || !inbox.items.is_empty();
+        inbox.woken = false;
+        woken
+    }
+}
+
+impl Drop for ZenohLink {
+    fn drop(&mut self) {
+        // Closing tells the others at once that this endpoint is gone (its token ends).
+        let _ = self.session.close().wait();
+    }
+}
+
+/// The session configuration, made in code (no file): only the given endpoints, no
+/// scouting, so a run never reaches beyond the hosts it names.
+fn config(spec: &ZenohSpec) -> Result<zenoh::Config, IpcError> {
+    let mut c = zenoh::Config::default();
+    let json = |v: &[String]| serde_json::to_string(v).expect("strings serialize");
+    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
+        c.insert_json5(k, v).map_err(|e| IpcError {
+            what: "zenoh configuration",
+            detail: format!("{k} = {v}: {e}"),
+        })
+    };
+    match spec {
+        ZenohSpec::Router { listen } => {
+            set(&mut c, "mode", r#""router""#)?;
+            set(&mut c, "listen/endpoints", &json(listen))?;
+            // A router otherwise waits half a second for peers it will never scout.
+            set(&mut c, "scouting/delay", "0")?;
+        }
+        ZenohSpec::Client { connect } => {
+            set(&mut c, "mode", r#""client""#)?;
+            set(&mut c, "connect/endpoints", &json(connect))?;
+        }
+    }
+    set(&mut c, "scouting/multicast/enabled", "false")?;
+    set(&mut c, "scouting/gossip/enabled", "false")?;
+    Ok(c)
+}
