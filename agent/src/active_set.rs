@@ -1440,8 +1440,9 @@ impl QpBackend for ActiveSetQp {
         (!self.warm.is_empty()).then(|| self.warm.clone())
     }
 
-    /// Also forgets the multipliers, so that a step started from the same working set
-    /// takes the same path whatever came before (rolled-back steps). The penalty is kept
+    /// Also forgets the multipliers, so that a step started from the same working set and
+    /// tuning ([`QpBackend::set_tuning`]) takes the same path whatever came before
+    /// (rolled-back steps). The penalty is kept
     /// for a working set of the same variables (the next time step's, shifted): it has
     /// adapted to the degeneracy of these problems, and starting it again from
     /// [`PENALTY`] costs each step's first QP several refactorizations. A rolled-back
@@ -1463,8 +1464,10 @@ impl QpBackend for ActiveSetQp {
         Some(self.core.pen)
     }
 
+    /// Takes effect with the next setup, which refactors with it (a rolled-back step is
+    /// always set up again).
     fn set_tuning(&mut self, t: f64) {
-        self.core.pen = t;
+        self.core.set_penalty(t);
     }
 }
 

@@ -3,6 +3,7 @@
 #![deny(missing_docs)]
 
 pub mod bench;
+pub mod live;
 pub mod multi;
 pub mod plot;
 pub mod progress;
@@ -36,6 +37,9 @@ pub struct RunOptions {
     pub record: bool,
     /// Over what a process run's messages go, and which agents join from elsewhere.
     pub network: Network,
+    /// Serve the run live over the Foxglove WebSocket protocol on 127.0.0.1:PORT (0: a
+    /// free port; `live.json` in the run folder names it).
+    pub live: Option<u16>,
 }
 
 /// The transport of a process run.

@@ -49,6 +49,11 @@ enum Command {
         /// command it prints (`agent ... --connect <endpoint>`).
         #[arg(long, value_delimiter = ',', value_name = "IDS")]
         remote_agents: Vec<u32>,
+        /// Serve the run live to Foxglove (WebSocket on 127.0.0.1, default port 8765):
+        /// every message the launcher hears, and the states, on the channels of
+        /// traffic.mcap (process runs).
+        #[arg(long, value_name = "PORT", num_args = 0..=1, default_missing_value = "8765", conflicts_with = "in_process")]
+        live: Option<u16>,
     },
     /// Remove agents from a live run (they leave at the next step boundary).
     Remove {
@@ -154,6 +159,7 @@ fn run() -> anyhow::Result<()> {
             transport,
             zenoh_listen,
             remote_agents,
+            live,
         } => {
             let s = load_with_backend(&scenario, qp_backend.as_deref())?;
             let zenoh = transport == "zenoh";
@@ -170,6 +176,7 @@ fn run() -> anyhow::Result<()> {
                     listen: zenoh_listen,
                     remote_agents,
                 },
+                live,
             };
             let (summary, dir) = if in_process {
                 run_in_process(&s, &opts)?

@@ -25,11 +25,13 @@ pub const REMOTE: &str = "remote";
 enum Exit {
     Process(std::process::ExitStatus),
     Failed(String),
+    /// A removed remote agent whose session ended.
+    Left,
 }
 
 impl Exit {
     fn success(&self) -> bool {
-        matches!(self, Exit::Process(s) if s.success())
+        matches!(self, Exit::Left) || matches!(self, Exit::Process(s) if s.success())
     }
 }
 
@@ -38,6 +40,7 @@ impl std::fmt::Display for Exit {
         match self {
             Exit::Process(s) => s.fmt(f),
             Exit::Failed(why) => f.write_str(why),
+            Exit::Left => f.write_str("left"),
         }
     }
 }
@@ -97,6 +100,8 @@ struct Launch {
     alive: BTreeSet<AgentId>,
     /// A task switch announced but not yet in force: `(from_step, phase)`.
     pending_switch: Option<(u32, u32)>,
+    /// The live view (`--live`), if served.
+    live: Option<crate::live::Live>,
 }
 
 impl Launch {
@@ -111,6 +116,9 @@ impl Launch {
         let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
         let m = self.msg(step, Payload::Control(c));
         self.ep.send(&m, &wake)?;
+        if let Some(live) = &self.live {
+            live.publish("send", "launcher", &wake, &m);
+        }
         Ok(())
     }
 
@@ -191,8 +199,35 @@ pub fn run_processes(
             s.agents.len(),
         );
     }
+    let net = &opts.network;
+    if let Some(&a) = net
+        .remote_agents
+        .iter()
+        .find(|a| !s.agent_ids().contains(a))
+    {
+        bail!(
+            "--remote-agents names agent {a}, which {} does not have",
+            s.name
+        );
+    }
+    if !net.remote_agents.is_empty() && !net.zenoh {
+        bail!("remote agents join over Zenoh: add --transport zenoh");
+    }
+    if let Some(l) = &net.listen {
+        if !l.starts_with("tcp/") || l.ends_with(":0") || !l.contains(':') {
+            bail!(
+                "--zenoh-listen {l}: give a TCP endpoint with its port, tcp/<ip>:<port> \
+                 (without --zenoh-listen a free port on 127.0.0.1 is taken)"
+            );
+        }
+    }
     let folder = crate::prepare_run(s, opts)?;
     let (dir, steps) = (folder.dir.clone(), folder.steps);
+    // Left by an earlier run into the same folder, they would send `launcher remove`
+    // and remote agents to a router that is not there.
+    for f in ["zenoh.json", "remote-agents.txt", "live.json"] {
+        let _ = std::fs::remove_file(dir.join(f));
+    }
     let run = {
         use std::hash::{Hash, Hasher};
         let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -224,19 +259,6 @@ pub fn run_processes(
     }
     let mut ns = RunNamespace::for_scenario(run, s).with_secret(secret);
     let net = &opts.network;
-    if let Some(&a) = net
-        .remote_agents
-        .iter()
-        .find(|a| !s.agent_ids().contains(a))
-    {
-        bail!(
-            "--remote-agents names agent {a}, which {} does not have",
-            s.name
-        );
-    }
-    if !net.remote_agents.is_empty() && !net.zenoh {
-        bail!("remote agents join over Zenoh: add --transport zenoh");
-    }
     if net.zenoh {
         let listen = match &net.listen {
             Some(l) => l.clone(),
@@ -413,6 +435,19 @@ fn supervise_inner(
     for a in s.agent_ids() {
         ep.connect(&agent_name(a))?;
     }
+    // Before the children start, so a viewer sees the run from its first message.
+    let live = match ctx.opts.live {
+        Some(port) => {
+            let live = crate::live::Live::start(s, port)?;
+            eprintln!("live view: ws://{} (Foxglove: Open connection)", live.addr);
+            std::fs::write(
+                ctx.dir.join("live.json"),
+                serde_json::json!({ "url": format!("ws://{}", live.addr) }).to_string(),
+            )?;
+            Some(live)
+        }
+        None => None,
+    };
     spawn_children(ctx, children)?;
     let mut l = Launch {
         ep,
@@ -420,6 +455,7 @@ fn supervise_inner(
         epoch: 0,
         alive: s.agent_ids().into_iter().collect(),
         pending_switch: None,
+        live,
     };
     ready_barrier(ctx, &mut l, children)?;
     let all = s.agent_ids();
@@ -558,6 +594,14 @@ fn ready_barrier(
     };
     let until = Instant::now() + Duration::from_secs_f64(deadline_s);
     while !expected.is_subset(&ready) {
+        // A remote agent cannot be watched as a child: its Zenoh session tells.
+        if let Some(gone) =
+            l.ep.departed()
+                .into_iter()
+                .find(|n| expected.contains(n) && !children.contains_key(n))
+        {
+            bail!("{gone} (remote) left during start-up: its Zenoh session ended; see its own log");
+        }
         for (peer, _, m) in l.ep.drain() {
             if let Ok(Message {
                 payload: Payload::Ready,
@@ -626,6 +670,9 @@ impl Supervisor<'_, '_> {
         };
         for (peer, _, m) in self.l.ep.drain() {
             let Ok(m) = m else { continue };
+            if let Some(live) = &self.l.live {
+                live.publish("recv", "launcher", &[peer.as_str()], &m);
+            }
             // A sign of life only from the agent itself: a message of this run (so with
             // its secret) naming the service's agent. A stranger's cannot keep a hung
             // agent alive.
@@ -752,7 +799,12 @@ impl Supervisor<'_, '_> {
         let silent: Vec<AgentId> = self
             .last_heard
             .iter()
-            .filter(|&(id, heard)| !self.hung.contains(id) && heard.elapsed() >= self.silence)
+            .filter(|&(id, heard)| {
+                !self.hung.contains(id)
+                    && self.l.alive.contains(id)
+                    && !self.removed_by_us.contains_key(id)
+                    && heard.elapsed() >= self.silence
+            })
             .map(|(&id, _)| id)
             .collect();
         for id in silent {
@@ -773,7 +825,10 @@ impl Supervisor<'_, '_> {
                 Some(c) => {
                     let _ = c.kill();
                 }
-                None => self.agent_exited(id, &name, Exit::Failed("hung".into()))?,
+                None => {
+                    let why = format!("no message within {} s", self.silence.as_secs_f64());
+                    self.agent_exited(id, &name, Exit::Failed(why))?
+                }
             }
         }
         Ok(())
@@ -790,8 +845,14 @@ impl Supervisor<'_, '_> {
                 continue;
             };
             if self.ctx.opts.network.remote_agents.contains(&id) {
-                let why = "its Zenoh session ended (liveliness token gone)".to_string();
-                self.agent_exited(id, &name, Exit::Failed(why))?;
+                // A removed agent leaves cleanly; its departure cannot tell a clean exit
+                // from a kill, so within its pending removal it counts as leaving.
+                let exit = if self.removed_by_us.contains_key(&id) {
+                    Exit::Left
+                } else {
+                    Exit::Failed("its Zenoh session ended (liveliness token gone)".into())
+                };
+                self.agent_exited(id, &name, exit)?;
             }
         }
         Ok(())
@@ -879,14 +940,15 @@ impl Supervisor<'_, '_> {
                 }
             }
         }
-        let status = if self.hung.contains(&id) {
-            format!(
-                "no message within {} s (killed)",
-                self.silence.as_secs_f64()
-            )
-        } else {
-            status.to_string()
-        };
+        let status =
+            if self.hung.contains(&id) && !self.ctx.opts.network.remote_agents.contains(&id) {
+                format!(
+                    "no message within {} s (killed)",
+                    self.silence.as_secs_f64()
+                )
+            } else {
+                status.to_string()
+            };
         self.summary.failures.push(FailureRecord {
             agent: id,
             step: latest,

@@ -19,7 +19,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// The JSON schema of the traffic channels.
-const MESSAGE_SCHEMA: &str = r#"{
+pub(crate) const MESSAGE_SCHEMA: &str = r#"{
   "title": "dyncoop message",
   "type": "object",
   "properties": {
@@ -39,7 +39,7 @@ const MESSAGE_SCHEMA: &str = r#"{
 }"#;
 
 /// The JSON schema of `/states`.
-const STATE_SCHEMA: &str = r#"{
+pub(crate) const STATE_SCHEMA: &str = r#"{
   "title": "dyncoop state",
   "type": "object",
   "properties": {
@@ -49,7 +49,7 @@ const STATE_SCHEMA: &str = r#"{
   }
 }"#;
 
-fn state_names(s: &Scenario) -> Vec<&'static str> {
+pub(crate) fn state_names(s: &Scenario) -> Vec<&'static str> {
     match s.model {
         ModelSpec::Satellite { .. } => Satellite::STATE_NAMES.to_vec(),
         ModelSpec::DoubleIntegrator { .. } => DoubleIntegrator::STATE_NAMES.to_vec(),

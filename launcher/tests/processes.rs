@@ -818,4 +818,118 @@ fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
     assert!(f["status"].as_str().unwrap().contains("Zenoh"), "{s}");
     assert_survivors(&out, &[1, 2, 4, 5], 12);
     assert_no_step_waited_out(&out, &[1, 2, 4, 5]);
+
+    // A remote agent stops when the launcher is killed: its parent is not the launcher,
+    // but the launcher's liveliness token goes with the launcher's session.
+    let (file, dir) = light_scenario("remote-orphan", 400, false);
+    let out = dir.join("run");
+    let mut launch = run_cmd(&file, &out)
+        .args(["--transport", "zenoh", "--remote-agents", "3"])
+        .spawn()
+        .unwrap();
+    while !out.join("remote-agents.txt").exists() {
+        assert!(Instant::now() < until, "no remote-agents.txt");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let agent = start_remote_agent(&out, &dir.join("host-b"), 3);
+    wait_for_steps(&out, 2, &mut launch);
+    launch.kill().unwrap();
+    let _ = launch.wait();
+    let status = wait(agent, "remote agent of a killed launcher");
+    assert!(
+        status.success(),
+        "the orphaned remote agent failed: {status}"
+    );
+}
+
+/// `--live`: a WebSocket client (as Foxglove is) gets the server info and the advertised
+/// channels, subscribes to `/states` and `/measurement`, and receives their messages of a
+/// running run, framed as the Foxglove WebSocket protocol says.
+#[test]
+fn live_view_serves_the_run_over_the_foxglove_websocket_protocol_works() {
+    use tungstenite::client::IntoClientRequest;
+    let (file, dir) = light_scenario("live", 40, false);
+    let out = dir.join("run");
+    let mut launch = run_cmd(&file, &out).args(["--live", "0"]).spawn().unwrap();
+    let until = Instant::now() + WATCHDOG;
+    let url = loop {
+        if let Ok(t) = std::fs::read_to_string(out.join("live.json")) {
+            let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+            break v["url"].as_str().unwrap().to_string();
+        }
+        assert!(Instant::now() < until, "no live.json");
+        assert!(
+            launch.try_wait().unwrap().is_none(),
+            "launcher exited early"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let mut req = url.as_str().into_client_request().unwrap();
+    req.headers_mut().insert(
+        "Sec-WebSocket-Protocol",
+        "foxglove.websocket.v1".parse().unwrap(),
+    );
+    let (mut ws, resp) = tungstenite::connect(req).unwrap();
+    assert_eq!(
+        resp.headers()["Sec-WebSocket-Protocol"],
+        "foxglove.websocket.v1"
+    );
+    let text = |ws: &mut tungstenite::WebSocket<_>| -> serde_json::Value {
+        match ws.read().unwrap() {
+            tungstenite::Message::Text(t) => serde_json::from_str(&t).unwrap(),
+            m => panic!("expected text, got {m:?}"),
+        }
+    };
+    assert_eq!(text(&mut ws)["op"], "serverInfo");
+    let adv = text(&mut ws);
+    assert_eq!(adv["op"], "advertise");
+    let topic_id = |topic: &str| {
+        adv["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .unwrap_or_else(|| panic!("{topic} not advertised: {adv}"))["id"]
+            .as_u64()
+            .unwrap()
+    };
+    for topic in [
+        "/states",
+        "/plan",
+        "/proposal",
+        "/consensus",
+        "/measurement",
+        "/control",
+    ] {
+        topic_id(topic);
+    }
+    let sub = serde_json::json!({ "op": "subscribe", "subscriptions": [
+        { "id": 7, "channelId": topic_id("/states") },
+        { "id": 9, "channelId": topic_id("/measurement") },
+    ]});
+    ws.send(tungstenite::Message::text(sub.to_string()))
+        .unwrap();
+    let (mut states, mut measurements) = (0, 0);
+    while states < 10 || measurements < 2 {
+        assert!(Instant::now() < until, "too few live messages");
+        let tungstenite::Message::Binary(b) = ws.read().unwrap() else {
+            continue;
+        };
+        assert_eq!(b[0], 0x01, "message data opcode");
+        let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
+        let body: serde_json::Value = serde_json::from_slice(&b[13..]).unwrap();
+        match sub {
+            7 => {
+                assert!(body["state"]["theta"].is_number(), "{body}");
+                states += 1;
+            }
+            9 => {
+                assert_eq!(body["kind"], "measurement");
+                measurements += 1;
+            }
+            s => panic!("message for subscription {s}"),
+        }
+    }
+    drop(ws);
+    assert!(wait(launch, "launcher run --live").success());
 }

@@ -144,7 +144,10 @@ pub fn parse_secret(hex: &str) -> Option<Secret> {
 pub fn secret_from_env() -> Result<Secret, IpcError> {
     let v = std::env::var(SECRET_ENV).map_err(|e| IpcError {
         what: "run secret",
-        detail: format!("{SECRET_ENV}: {e} (agents and plants are started by `launcher run`)"),
+        detail: format!(
+            "{SECRET_ENV}: {e} (the launcher hands it to the processes it starts; an agent \
+             started by hand takes --secret-file <run folder>/run.secret)"
+        ),
     })?;
     parse_secret(&v).ok_or_else(|| IpcError {
         what: "run secret",
@@ -473,7 +476,7 @@ impl Endpoint {
         bytes.extend_from_slice(&encode(msg));
         match &mut self.link {
             Link::Shm(l) => l.send(&bytes, wake)?,
-            Link::Zenoh(l) => l.send(bytes.clone(), wake)?,
+            Link::Zenoh(l) => l.send(bytes.clone())?,
         }
         if let Some(r) = self.recorder.as_mut() {
             r.record("send", wake, msg);

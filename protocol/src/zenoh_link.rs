@@ -54,18 +54,19 @@ impl ZenohSpec {
     }
 }
 
-/// Zenoh's thread pool for a process of a run: one worker for everything. Zenoh's default
-/// pools (five, with several threads each) make a message's round trip through the router
-/// 60–350 µs on two shared cores; on one worker it is ~25 µs, and a run's callbacks only
-/// queue bytes. Call first thing in `main`, before any thread exists (it sets the
+/// Zenoh's thread pools for a process of a run: one worker each. Zenoh's defaults give
+/// each of its five pools several threads, which compete for two cores with the run's own
+/// work. Handing all pools over to one worker (fewer threads still) lost messages under
+/// load in our tests — a process went silent at a step's start — so each pool keeps a
+/// worker of its own. Call first thing in `main`, before any thread exists (it sets the
 /// environment variable Zenoh reads); a value the user set is kept.
 pub fn configure_runtime() {
     const VAR: &str = "ZENOH_RUNTIME";
     if std::env::var_os(VAR).is_none() {
         std::env::set_var(
             VAR,
-            "(app: (worker_threads: 1, max_blocking_threads: 1), acc: (handover: app), \
-             tx: (handover: app), rx: (handover: app), net: (handover: app))",
+            "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), \
+             rx: (worker_threads: 1), net: (worker_threads: 1))",
         );
     }
 }
@@ -99,10 +100,15 @@ fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
     let (m, cv) = &**shared;
     let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
     let seen = inbox.seen.entry(peer.to_string()).or_default();
+    // Only the last few are kept: a duplicate comes from the history, which is short, and
+    // anything older than the oldest kept was delivered already.
+    let full = seen.len() >= 4 * HISTORY;
+    if full && seen.first().is_some_and(|&f| seq < f) {
+        return;
+    }
     if !seen.insert(seq) {
         return;
     }
-    // Only the last few matter: a duplicate comes from the history, which is short.
     while seen.len() > 4 * HISTORY {
         seen.pop_first();
     }
@@ -121,7 +127,7 @@ pub struct ZenohLink {
     session: zenoh::Session,
     key: String,
     name: String,
-    publisher: zenoh::pubsub::Publisher<'static>,
+    publisher: String,
     seq: u64,
     history: History,
     subscribers: BTreeMap<String, zenoh::pubsub::Subscriber<()>>,
@@ -138,14 +144,14 @@ impl ZenohLink {
         let session = zenoh::open(config(spec)?)
             .wait()
             .map_err(zerr("zenoh session"))?;
-        let publisher = session
-            .declare_publisher(format!("{key}/data/{name}"))
-            .wait()
-            .map_err(zerr("zenoh publisher"))?;
+        // Puts name their key in full rather than through a declared publisher: with a
+        // declared one, the router's numeric key mapping could reach a receiver after the
+        // data that uses it ("Received Data for unknown expr_id"), and the message was lost.
+        let publisher = format!("{key}/data/{name}");
         let shared: Shared = Arc::default();
         let history: History = Arc::default();
-        // Replies are sent from a thread of their own: a callback runs on Zenoh's single
-        // worker (see [`configure_runtime`]), and a reply waited for there never goes out.
+        // Replies are sent from a thread of their own: a callback runs on a Zenoh worker
+        // (one per pool, see [`configure_runtime`]), which must not block on a reply.
         let (queries, pending) = std::sync::mpsc::channel::<zenoh::query::Query>();
         let hist = history.clone();
         std::thread::Builder::new()
@@ -196,6 +202,10 @@ impl ZenohLink {
         let watch = session
             .liveliness()
             .declare_subscriber(format!("{key}/alive/*"))
+            // With the tokens that exist already: only a token this session has learnt of
+            // is reported gone when the link to it breaks (the launcher's, for an agent on
+            // another host whose launcher is killed).
+            .history(true)
             .callback(move |s| {
                 if s.kind() == SampleKind::Delete {
                     let who = s
@@ -217,7 +227,11 @@ impl ZenohLink {
             key,
             name: name.to_string(),
             publisher,
-            seq: 0,
+            // A process that takes the name of one before it (a second `launcher remove`)
+            // continues above its sequence numbers, not within them.
+            seq: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64),
             history,
             subscribers: BTreeMap::new(),
             shared,
@@ -264,9 +278,9 @@ impl ZenohLink {
         Ok(())
     }
 
-    /// Publish `bytes` and wake the endpoints in `wake` (a subscriber's callback already
-    /// wakes it; the explicit wake is for peers that wait for a wake alone).
-    pub fn send(&mut self, bytes: Vec<u8>, _wake: &[&str]) -> Result<(), IpcError> {
+    /// Publish `bytes`. Its receivers need no wake: their subscriber's callback wakes
+    /// them.
+    pub fn send(&mut self, bytes: Vec<u8>) -> Result<(), IpcError> {
         self.seq += 1;
         {
             let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
@@ -275,9 +289,12 @@ impl ZenohLink {
             }
             h.push_back((self.seq, bytes.clone()));
         }
-        self.publisher
-            .put(bytes)
+        self.session
+            .put(&self.publisher, bytes)
             .attachment(self.seq.to_le_bytes().to_vec())
+            // Never dropped on a busy link (Zenoh's default for puts): a lost message costs
+            // a step's deadline.
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(zerr("zenoh put"))
     }
