@@ -759,18 +759,14 @@ fn start_remote_agent(out: &Path, host: &Path, id: u32) -> Child {
         .unwrap()
 }
 
-/// Two "hosts" on one machine: the launcher starts the plant and agents 1, 3, 5, and
-/// agents 2 and 4 join from their own folders through the router's TCP endpoint, as on
-/// another host. The run matches shared memory bit for bit. Then a remote agent killed
-/// with SIGKILL is survived: its Zenoh session ends, the launcher sees its liveliness
-/// token go and re-forms the topology.
-#[test]
-fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
-    let (file, dir) = light_scenario("remote", 6, false);
-    run(&file, &dir.join("shm"), &[]);
-    let out = dir.join("zenoh");
+/// Start a Zenoh run of the light scenario that leaves `remote` (e.g. `"2,4"`) to be
+/// started by hand, and wait for its `remote-agents.txt`. Returns the scenario's folder,
+/// the run folder and the launcher.
+fn start_with_remote(tag: &str, steps: u32, remote: &str) -> (PathBuf, PathBuf, Child) {
+    let (file, dir) = light_scenario(tag, steps, false);
+    let out = dir.join(if remote.contains(',') { "zenoh" } else { "run" });
     let mut launch = run_cmd(&file, &out)
-        .args(["--transport", "zenoh", "--remote-agents", "2,4"])
+        .args(["--transport", "zenoh", "--remote-agents", remote])
         .spawn()
         .unwrap();
     let until = Instant::now() + WATCHDOG;
@@ -782,6 +778,18 @@ fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+    (dir, out, launch)
+}
+
+/// Two "hosts" on one machine: the launcher starts the plant and agents 1, 3, 5, and
+/// agents 2 and 4 join from their own folders through the router's TCP endpoint, as on
+/// another host. The run matches shared memory bit for bit. Then a remote agent killed
+/// with SIGKILL is survived: its Zenoh session ends, the launcher sees its liveliness
+/// token go and re-forms the topology.
+#[test]
+fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
+    let (dir, out, launch) = start_with_remote("remote", 6, "2,4");
+    run(&dir.join("scenario.toml"), &dir.join("shm"), &[]);
     let remote: Vec<Child> = [2, 4]
         .iter()
         .map(|&a| start_remote_agent(&out, &dir.join(format!("host-b-{a}")), a))
@@ -797,16 +805,7 @@ fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
         "the run with remote agents differs from shared memory"
     );
 
-    let (file, dir) = light_scenario("remote-kill", 12, false);
-    let out = dir.join("run");
-    let mut launch = run_cmd(&file, &out)
-        .args(["--transport", "zenoh", "--remote-agents", "3"])
-        .spawn()
-        .unwrap();
-    while !out.join("remote-agents.txt").exists() {
-        assert!(Instant::now() < until, "no remote-agents.txt");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let (dir, out, mut launch) = start_with_remote("remote-kill", 12, "3");
     let mut agent = start_remote_agent(&out, &dir.join("host-b"), 3);
     wait_for_steps(&out, 4, &mut launch);
     agent.kill().unwrap();
@@ -821,16 +820,7 @@ fn remote_agents_over_zenoh_match_and_a_killed_one_is_survived_works() {
 
     // A remote agent stops when the launcher is killed: its parent is not the launcher,
     // but the launcher's liveliness token goes with the launcher's session.
-    let (file, dir) = light_scenario("remote-orphan", 400, false);
-    let out = dir.join("run");
-    let mut launch = run_cmd(&file, &out)
-        .args(["--transport", "zenoh", "--remote-agents", "3"])
-        .spawn()
-        .unwrap();
-    while !out.join("remote-agents.txt").exists() {
-        assert!(Instant::now() < until, "no remote-agents.txt");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let (dir, out, mut launch) = start_with_remote("remote-orphan", 400, "3");
     let agent = start_remote_agent(&out, &dir.join("host-b"), 3);
     wait_for_steps(&out, 2, &mut launch);
     launch.kill().unwrap();
