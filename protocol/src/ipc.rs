@@ -501,11 +501,13 @@ impl Endpoint {
         }
     }
 
-    /// Wake `peer` without a message.
+    /// Wake `peer` without a message (so that it hands a new subscriber its history).
+    /// Over Zenoh nothing needs waking: every message wakes its receivers through their
+    /// subscriptions, and a new subscriber fetches the history itself.
     pub fn wake(&self, peer: &str) {
         match &self.link {
             Link::Shm(l) => l.wake(peer),
-            Link::Zenoh(l) => l.wake(peer),
+            Link::Zenoh(_) => {}
         }
     }
 

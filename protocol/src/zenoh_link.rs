@@ -5,7 +5,6 @@
 //! The launcher's endpoint is a Zenoh router listening on a TCP endpoint; every other
 //! process is a client of it. Under the run's key `dyncoop/<run>`:
 //! - `data/<name>`: what endpoint `name` publishes (a subscriber per peer it hears);
-//! - `wake/<name>`: empty puts that wake `name`'s [`wait`](ZenohLink::wait);
 //! - `history/<name>`: a queryable with `name`'s last [`HISTORY`] messages, which a new
 //!   subscriber fetches (as iceoryx2's publisher history hands them to late subscribers);
 //! - `alive/<name>`: `name`'s liveliness token, which vanishes when its process ends,
@@ -133,7 +132,6 @@ pub struct ZenohLink {
     subscribers: BTreeMap<String, zenoh::pubsub::Subscriber<()>>,
     shared: Shared,
     _queryable: zenoh::query::Queryable<()>,
-    _wake: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::liveliness::LivelinessToken,
     _watch: zenoh::pubsub::Subscriber<()>,
 }
@@ -182,16 +180,6 @@ impl ZenohLink {
             })
             .wait()
             .map_err(zerr("zenoh queryable"))?;
-        let sh = shared.clone();
-        let wake = session
-            .declare_subscriber(format!("{key}/wake/{name}"))
-            .callback(move |_| {
-                let (m, cv) = &*sh;
-                m.lock().unwrap_or_else(|e| e.into_inner()).woken = true;
-                cv.notify_all();
-            })
-            .wait()
-            .map_err(zerr("zenoh wake subscriber"))?;
         let alive = session
             .liveliness()
             .declare_token(format!("{key}/alive/{name}"))
@@ -236,7 +224,6 @@ impl ZenohLink {
             subscribers: BTreeMap::new(),
             shared,
             _queryable: queryable,
-            _wake: wake,
             _alive: alive,
             _watch: watch,
         })
@@ -309,14 +296,6 @@ impl ZenohLink {
     /// Whether `peer` is heard.
     pub fn is_connected(&self, peer: &str) -> bool {
         self.subscribers.contains_key(peer)
-    }
-
-    /// Wake `peer` without a message.
-    pub fn wake(&self, peer: &str) {
-        let _ = self
-            .session
-            .put(format!("{}/wake/{peer}", self.key), Vec::<u8>::new())
-            .wait();
     }
 
     /// Hand everything received so far to `take`, in arrival order.
