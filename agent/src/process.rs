@@ -61,12 +61,7 @@ fn interrupts(c: &Control, in_progress: Option<u32>) -> bool {
 /// The first step a new epoch (a topology or a task switch) is in force; `None` for
 /// a shutdown.
 fn from_step(c: &Control) -> Option<u32> {
-    match c {
-        Control::Shutdown => None,
-        Control::Topology { from_step, .. } | Control::SwitchTask { from_step, .. } => {
-            Some(*from_step)
-        }
-    }
+    c.opens().map(|(_, from)| from)
 }
 
 impl IpcTransport {

@@ -212,14 +212,8 @@ fn replay_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         .collect();
     'steps: for (step, m) in &measurements {
         for c in &controls {
-            let (epoch, from) = match c {
-                Control::Topology {
-                    epoch, from_step, ..
-                }
-                | Control::SwitchTask {
-                    epoch, from_step, ..
-                } => (*epoch, *from_step),
-                Control::Shutdown => continue,
+            let Some((epoch, from)) = c.opens() else {
+                continue;
             };
             if from > *step || epoch <= solver.epoch() {
                 continue;

@@ -353,14 +353,8 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     // Apply topologies that are due: from_step at or before the step under way (or about to start).
     let mut keep = VecDeque::new();
     while let Some(c) = st.pending.pop_front() {
-        let (epoch, from_step) = match &c {
-            Control::Topology {
-                epoch, from_step, ..
-            }
-            | Control::SwitchTask {
-                epoch, from_step, ..
-            } => (*epoch, *from_step),
-            Control::Shutdown => continue,
+        let Some((epoch, from_step)) = c.opens() else {
+            continue;
         };
         if from_step > step || epoch <= st.epoch {
             if epoch > st.epoch {

@@ -167,6 +167,22 @@ pub enum Control {
     Shutdown,
 }
 
+impl Control {
+    /// The epoch this control opens and the first step it is in force (a topology or a
+    /// task switch); `None` for a shutdown.
+    pub fn opens(&self) -> Option<(u32, u32)> {
+        match self {
+            Control::Topology {
+                epoch, from_step, ..
+            }
+            | Control::SwitchTask {
+                epoch, from_step, ..
+            } => Some((*epoch, *from_step)),
+            Control::Shutdown => None,
+        }
+    }
+}
+
 /// Payload of a message on the agents' data plane.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
