@@ -206,7 +206,26 @@ struct Core {
     scratch: Scratch,
 }
 
-/// Work vectors of [`Core::same_set_solve`], kept so that a solve allocates nothing.
+/// The largest entries of a KKT residual ([`Core::exact_residual`]) and the sizes of
+/// the terms they are measured against.
+struct Residual {
+    /// Stationarity on the free variables, and the largest term of `Px + q` or `Aᵀy`.
+    stat: f64,
+    scale: f64,
+    /// Equality residual, and the largest of `1`, `|b|`, `|Ax|`.
+    eq: f64,
+    bscale: f64,
+}
+
+impl Residual {
+    /// Whether the point passes the KKT certificate ([`TOL_KKT`]).
+    fn certified(&self) -> bool {
+        self.stat <= TOL_KKT * self.scale && self.eq <= TOL_KKT * self.bscale
+    }
+}
+
+/// Work vectors of [`Core::same_set_solve`] and [`Core::exact_residual`], kept so that a
+/// solve allocates nothing.
 #[derive(Default)]
 struct Scratch {
     x0: Vec<f64>,
@@ -862,29 +881,48 @@ impl Core {
     /// Check the KKT conditions of the current point (the multipliers' signs were checked
     /// by the inner solve): whether they hold, and the equality residual, absolute and
     /// relative to the size of its terms.
-    fn certify(&self) -> (bool, f64, f64) {
+    fn certify(&mut self) -> (bool, f64, f64) {
+        let mut sc = std::mem::take(&mut self.scratch);
+        let r = self.exact_residual(&mut sc);
+        self.scratch = sc;
+        (r.certified(), r.eq, r.eq / r.bscale)
+    }
+
+    /// The KKT residual of the current point on the working set, into `sc`: `g = Px + q`,
+    /// `aty = Aᵀy`, `rx = −(g + Aᵀy)` on free variables (0 on fixed ones), `ax = Ax` and
+    /// `ry = b − Ax`, with the largest entries and the sizes of the terms they are
+    /// measured against.
+    fn exact_residual(&self, sc: &mut Scratch) -> Residual {
         let (n, m) = (self.n, self.m);
-        let mut g = self.q.clone();
-        self.p.mul_add(&self.x, &mut g);
-        let mut scale = 1.0f64;
-        let mut stat = 0.0f64;
+        sc.resize(n, m);
+        sc.g.copy_from_slice(&self.q);
+        self.p.mul_add(&self.x, &mut sc.g);
+        let (mut scale, mut stat) = (1.0f64, 0.0f64);
         for k in 0..n {
             let aty = self.a.col_dot(k, &self.y);
-            scale = scale.max(g[k].abs()).max(aty.abs());
-            if self.st[k] == FREE {
-                stat = stat.max((g[k] + aty).abs());
-            }
+            sc.aty[k] = aty;
+            scale = scale.max(sc.g[k].abs()).max(aty.abs());
+            sc.rx[k] = if self.st[k] == FREE {
+                -(sc.g[k] + aty)
+            } else {
+                0.0
+            };
+            stat = stat.max(sc.rx[k].abs());
         }
-        let mut ax = vec![0.0; m];
-        self.a.mul_add(&self.x, &mut ax);
-        let mut eq = 0.0f64;
-        let mut bscale = 1.0f64;
+        sc.ax.iter_mut().for_each(|v| *v = 0.0);
+        self.a.mul_add(&self.x, &mut sc.ax);
+        let (mut bscale, mut eq) = (1.0f64, 0.0f64);
         for r in 0..m {
-            eq = eq.max((ax[r] - self.b[r]).abs());
-            bscale = bscale.max(self.b[r].abs()).max(ax[r].abs());
+            sc.ry[r] = self.b[r] - sc.ax[r];
+            bscale = bscale.max(self.b[r].abs()).max(sc.ax[r].abs());
+            eq = eq.max(sc.ry[r].abs());
         }
-        let ok = stat <= TOL_KKT * scale && eq <= TOL_KKT * bscale;
-        (ok, eq, eq / bscale)
+        Residual {
+            stat,
+            scale,
+            eq,
+            bscale,
+        }
     }
 
     /// The exact KKT point of the current working set, by iterative refinement of the
@@ -910,31 +948,8 @@ impl Core {
         let mut last = f64::INFINITY;
         let mut done = false;
         for it in 0..=MAX_REFINE {
-            // Exact residual: −(Px + q + Aᵀy) on free variables and b − Ax on the rows,
-            // each relative to the size of its terms, as `certify` measures them.
-            sc.g.copy_from_slice(&self.q);
-            self.p.mul_add(&self.x, &mut sc.g);
-            let (mut scale, mut stat) = (1.0f64, 0.0f64);
-            for k in 0..n {
-                let aty = self.a.col_dot(k, &self.y);
-                sc.aty[k] = aty;
-                scale = scale.max(sc.g[k].abs()).max(aty.abs());
-                sc.rx[k] = if self.st[k] == FREE {
-                    -(sc.g[k] + aty)
-                } else {
-                    0.0
-                };
-                stat = stat.max(sc.rx[k].abs());
-            }
-            sc.ax.iter_mut().for_each(|v| *v = 0.0);
-            self.a.mul_add(&self.x, &mut sc.ax);
-            let (mut bscale, mut eq) = (1.0f64, 0.0f64);
-            for r in 0..m {
-                sc.ry[r] = self.b[r] - sc.ax[r];
-                bscale = bscale.max(self.b[r].abs()).max(sc.ax[r].abs());
-                eq = eq.max(sc.ry[r].abs());
-            }
-            let (stat, eq) = (stat / scale, eq / bscale);
+            let r = self.exact_residual(&mut sc);
+            let (stat, eq) = (r.stat / r.scale, r.eq / r.bscale);
             let rel = stat.max(eq);
             if !rel.is_finite() {
                 break;
@@ -986,7 +1001,7 @@ impl Core {
             let inside = (0..n).all(|k| self.x[k] >= self.lb[k] && self.x[k] <= self.ub[k]);
             if !inside {
                 self.clip();
-                done = self.certify().0;
+                done = self.exact_residual(&mut sc).certified();
             }
         }
         if done {
@@ -1404,11 +1419,12 @@ impl QpBackend for ActiveSetQp {
             result = self.core.solve(max_changes);
         }
         if result.is_err() {
+            let residual = self.core.certify().1;
             tracing::debug!(
                 changes = self.core.changes,
                 outer = self.core.outer,
                 penalty = self.core.pen,
-                residual = self.core.certify().1,
+                residual,
                 "active-set solve gave up"
             );
         }
