@@ -258,7 +258,6 @@ pub fn run_processes(
         )?;
     }
     let mut ns = RunNamespace::for_scenario(run, s).with_secret(secret);
-    let net = &opts.network;
     if net.zenoh {
         let listen = match &net.listen {
             Some(l) => l.clone(),

@@ -474,15 +474,16 @@ impl Endpoint {
     pub fn send(&mut self, msg: &Message, wake: &[&str]) -> Result<usize, IpcError> {
         let mut bytes = self.secret.to_vec();
         bytes.extend_from_slice(&encode(msg));
+        let len = bytes.len();
         match &mut self.link {
             Link::Shm(l) => l.send(&bytes, wake)?,
-            Link::Zenoh(l) => l.send(bytes.clone())?,
+            Link::Zenoh(l) => l.send(bytes)?,
         }
         if let Some(r) = self.recorder.as_mut() {
             r.record("send", wake, msg);
         }
-        self.bytes_sent += bytes.len() as u64;
-        Ok(bytes.len())
+        self.bytes_sent += len as u64;
+        Ok(len)
     }
 
     /// Stop hearing `peer` (a neighbour no longer).

@@ -92,8 +92,9 @@ struct Inbox {
 
 type Shared = Arc<(Mutex<Inbox>, Condvar)>;
 
-/// The last messages sent, with their sequence numbers (the history queryable's answer).
-type History = Arc<Mutex<VecDeque<(u64, Vec<u8>)>>>;
+/// The last messages sent, with their sequence numbers (the history queryable's answer);
+/// `ZBytes` share the sent buffer, so keeping them copies nothing.
+type History = Arc<Mutex<VecDeque<(u64, zenoh::bytes::ZBytes)>>>;
 
 fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
     let (m, cv) = &**shared;
@@ -157,7 +158,7 @@ impl ZenohLink {
             .spawn(move || {
                 // Ends when the queryable (and with it the sender) is dropped.
                 for q in pending {
-                    let items: Vec<(u64, Vec<u8>)> = hist
+                    let items: Vec<(u64, zenoh::bytes::ZBytes)> = hist
                         .lock()
                         .unwrap_or_else(|e| e.into_inner())
                         .iter()
@@ -269,6 +270,7 @@ impl ZenohLink {
     /// them.
     pub fn send(&mut self, bytes: Vec<u8>) -> Result<(), IpcError> {
         self.seq += 1;
+        let bytes = zenoh::bytes::ZBytes::from(bytes);
         {
             let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
             if h.len() == HISTORY {
