@@ -73,8 +73,11 @@ const MIN_PROGRESS: f64 = 0.1;
 const TOL_PRIMAL: f64 = 1e-9;
 /// A multiplier has the wrong sign beyond this fraction of `1 + ‖q‖∞`.
 const TOL_DUAL: f64 = 1e-10;
-/// Refinement stops at this relative residual of the (regularized) KKT system.
-const TOL_REFINE: f64 = 1e-14;
+/// Refinement stops at this relative residual of the (regularized) KKT system. The
+/// multiplier loop's solves only steer the working set (ratio tests, multiplier signs);
+/// its answer is certified against the exact KKT conditions, and polished by the outer
+/// iterations, separately. (1e-14 cost a quarter more back-substitutions per change.)
+const TOL_REFINE: f64 = 1e-10;
 /// A solve whose refinement stalls above this relative residual fails (the answer is
 /// certified separately against the KKT conditions at the end, see [`TOL_KKT`]).
 const TOL_ACCEPT: f64 = 1e-8;
@@ -83,9 +86,18 @@ const MAX_REFINE: usize = 6;
 /// A solution is returned only if its equality residual and stationarity error are below
 /// this, relative to the size of the terms (the acceptance bound is 1e-9).
 pub const TOL_KKT: f64 = 1e-10;
-/// Relative equality residual at which the outer loop stops: the residual is priced by
+/// Relative equality residual at which the multiplier loop stops: the residual is priced by
 /// multipliers of up to ~1e6 in the objective, so it is driven to round-off.
 const TOL_EQ: f64 = 1e-16;
+/// The same-working-set solve stops refining at these relative stationarity and equality
+/// residuals. Stationarity: a few units above the round-off floor seen on the satellites'
+/// QPs (3e-15), where a further correction costs a back-substitution and gains nothing;
+/// inside ADMM the previous solution often meets it already (a consensus that has
+/// settled). The equality residual keeps the multiplier loop's target ([`TOL_EQ`]): it is
+/// priced by large multipliers, and it is how far an inequality row's slack may sit from
+/// its row (1e-15 let rows exceed their sides by 2e-12 in the unit tests).
+const TOL_STAT_DONE: f64 = 1e-14;
+const TOL_EQ_DONE: f64 = 1e-16;
 /// Below this relative residual a slow outer iteration means round-off, not a small `μ`.
 const TOL_EQ_FLOOR: f64 = 1e-13;
 /// Multiplier updates at most; a solve still certified there is returned.
@@ -107,10 +119,13 @@ struct Csc {
 
 impl Csc {
     fn from_clarabel(m: CscMatrix<f64>) -> Self {
+        Self::new(m.colptr, m.rowval, m.nzval)
+    }
+    fn new(colptr: Vec<usize>, rowval: Vec<usize>, nzval: Vec<f64>) -> Self {
         Csc {
-            colptr: m.colptr,
-            rowval: m.rowval,
-            nzval: m.nzval,
+            colptr,
+            rowval,
+            nzval,
         }
     }
     fn cols(&self) -> usize {
@@ -204,6 +219,12 @@ struct Core {
     k0_solves: u64,
     work: Vec<f64>,
     scratch: Scratch,
+    /// Pattern of the last setup's `P` upper triangle, and for each entry of the full `P`
+    /// its index there.
+    p_upper_pattern: (Vec<usize>, Vec<usize>),
+    p_src: Vec<usize>,
+    /// Whether `equil` may start the next setup's equilibration.
+    equil_warm: bool,
 }
 
 /// The largest entries of a KKT residual ([`Core::exact_residual`]) and the sizes of
@@ -290,18 +311,79 @@ impl Core {
     ) {
         let n = lb.len();
         let m = b.len();
-        // Full symmetric P from its upper triangle.
-        let mut t: Vec<(usize, usize, f64)> = Vec::with_capacity(2 * p_upper.nzval.len());
+        // The pattern is the same from setup to setup (it changes when the Lagrangian
+        // Hessian first gets constraint curvature, and where presolve eliminates other
+        // rows): then only the values are copied. The pattern work was half a setup.
+        let same_pattern = n == self.n
+            && m == self.m
+            && self.kkt.is_some()
+            && self.p_upper_pattern.0 == p_upper.colptr
+            && self.p_upper_pattern.1 == p_upper.rowval
+            && self.a.colptr == a.colptr
+            && self.a.rowval == a.rowval;
+        if same_pattern {
+            for (v, &src) in self.p.nzval.iter_mut().zip(&self.p_src) {
+                *v = p_upper.nzval[src];
+            }
+            self.a.nzval = a.nzval;
+        } else {
+            self.build_pattern(p_upper, a, n, m);
+        }
+        self.scale = (0..n).map(|k| bound_scale(lb[k], ub[k])).collect();
+        self.n = n;
+        self.m = m;
+        self.b = b;
+        self.lb = lb;
+        self.ub = ub;
+        // A new linearization's step starts at zero; its multipliers are the last ones.
+        self.x = vec![0.0; n];
+        if self.y.len() != m {
+            self.y = vec![0.0; m];
+        }
+        self.mu = vec![0.0; n];
+        self.work = vec![0.0; n + m];
+        self.equilibrate();
+        if self.st.len() != n {
+            self.st = vec![FREE; n];
+        }
+        // A warm working set must name bounds that exist.
+        for k in 0..n {
+            if (self.st[k] == UPPER && !self.ub[k].is_finite())
+                || (self.st[k] == LOWER && !self.lb[k].is_finite())
+            {
+                self.st[k] = FREE;
+            }
+        }
+    }
+
+    /// The full symmetric `P`, `A`, and the KKT pattern with the source of each entry.
+    fn build_pattern(&mut self, p_upper: CscMatrix<f64>, a: CscMatrix<f64>, n: usize, m: usize) {
+        // Full symmetric P from its upper triangle; each entry remembers its source.
+        let mut t: Vec<(usize, usize, usize)> = Vec::with_capacity(2 * p_upper.nzval.len());
         for j in 0..p_upper.n {
             for p in p_upper.colptr[j]..p_upper.colptr[j + 1] {
                 let i = p_upper.rowval[p];
-                t.push((j, i, p_upper.nzval[p]));
+                t.push((j, i, p));
                 if i != j {
-                    t.push((i, j, p_upper.nzval[p]));
+                    t.push((i, j, p));
                 }
             }
         }
-        let p = csc_from_sorted(n, t);
+        t.sort_by_key(|&(c, r, _)| (c, r));
+        let mut pcolptr = vec![0usize; n + 1];
+        for &(c, _, _) in &t {
+            pcolptr[c + 1] += 1;
+        }
+        for c in 0..n {
+            pcolptr[c + 1] += pcolptr[c];
+        }
+        self.p_src = t.iter().map(|&(_, _, src)| src).collect();
+        let p = Csc::new(
+            pcolptr,
+            t.iter().map(|&(_, r, _)| r).collect(),
+            t.iter().map(|&(_, _, src)| p_upper.nzval[src]).collect(),
+        );
+        self.p_upper_pattern = (p_upper.colptr, p_upper.rowval);
         let a = Csc::from_clarabel(a);
         // KKT upper triangle: P's upper part, Aᵀ in the (x, y) block, −μ on the y diagonal.
         let mut e: Vec<(usize, usize, KktSrc)> =
@@ -346,33 +428,10 @@ impl Core {
         self.kkt_vals = vec![0.0; rowval.len()];
         self.all_idx = (0..rowval.len()).collect();
         self.kkt = Some(CscMatrix::new(nk, nk, colptr, rowval, vec![0.0; e.len()]));
-        self.scale = (0..n).map(|k| bound_scale(lb[k], ub[k])).collect();
-        self.n = n;
-        self.m = m;
         self.p = p;
         self.a = a;
-        self.b = b;
-        self.lb = lb;
-        self.ub = ub;
-        // A new linearization's step starts at zero; its multipliers are the last ones.
-        self.x = vec![0.0; n];
-        if self.y.len() != m {
-            self.y = vec![0.0; m];
-        }
-        self.mu = vec![0.0; n];
-        self.work = vec![0.0; nk];
-        self.equilibrate();
-        if self.st.len() != n {
-            self.st = vec![FREE; n];
-        }
-        // A warm working set must name bounds that exist.
-        for k in 0..n {
-            if (self.st[k] == UPPER && !self.ub[k].is_finite())
-                || (self.st[k] == LOWER && !self.lb[k].is_finite())
-            {
-                self.st[k] = FREE;
-            }
-        }
+        // A new pattern (or size) has nothing to warm-start its equilibration from.
+        self.equil.clear();
     }
 
     /// Symmetric Ruiz equilibration of `[P Aᵀ; A 0]`: the variables' units span seven
@@ -380,19 +439,32 @@ impl Core {
     /// the regularized KKT matrix lose most of their digits.
     fn equilibrate(&mut self) {
         let (n, m) = (self.n, self.m);
-        let mut d = vec![1.0; n + m];
+        // Within a time step the matrices move little between outer iterations, and
+        // the last scaling is a start a pass or two from the fixed point (nine from one).
+        // A step starts cold (`ActiveSetQp::set_active_set`), so a re-solved step scales
+        // the same way.
+        let mut d = if self.equil_warm && self.equil.len() == n + m {
+            std::mem::take(&mut self.equil)
+        } else {
+            vec![1.0; n + m]
+        };
         let mut rmax = vec![0.0f64; n + m];
         for _ in 0..12 {
             rmax.iter_mut().for_each(|v| *v = 0.0);
             for j in 0..n {
-                for (i, v) in self.p.col(j) {
-                    rmax[i] = rmax[i].max((d[i] * v * d[j]).abs());
+                let dj = d[j];
+                let (p0, p1) = (self.p.colptr[j], self.p.colptr[j + 1]);
+                for (&i, &v) in self.p.rowval[p0..p1].iter().zip(&self.p.nzval[p0..p1]) {
+                    rmax[i] = rmax[i].max((d[i] * v * dj).abs());
                 }
-                for (r, v) in self.a.col(j) {
-                    let e = (d[n + r] * v * d[j]).abs();
+                let (a0, a1) = (self.a.colptr[j], self.a.colptr[j + 1]);
+                let mut cmax = rmax[j];
+                for (&r, &v) in self.a.rowval[a0..a1].iter().zip(&self.a.nzval[a0..a1]) {
+                    let e = (d[n + r] * v * dj).abs();
                     rmax[n + r] = rmax[n + r].max(e);
-                    rmax[j] = rmax[j].max(e);
+                    cmax = cmax.max(e);
                 }
+                rmax[j] = cmax;
             }
             let mut done = true;
             for k in 0..n + m {
@@ -406,6 +478,7 @@ impl Core {
                 break;
             }
         }
+        self.equil_warm = true;
         self.equil = d;
         self.set_penalty(if self.pen > 0.0 { self.pen } else { PENALTY });
     }
@@ -895,27 +968,37 @@ impl Core {
     fn exact_residual(&self, sc: &mut Scratch) -> Residual {
         let (n, m) = (self.n, self.m);
         sc.resize(n, m);
-        sc.g.copy_from_slice(&self.q);
-        self.p.mul_add(&self.x, &mut sc.g);
+        // One pass over the columns: `Px` by columns of the symmetric `P`, `Aᵀy` by
+        // columns of `A`, and `Ax` scattered from the same column.
+        let (p, a) = (&self.p, &self.a);
+        let (x, y) = (&self.x[..n], &self.y[..m]);
+        sc.ax.iter_mut().for_each(|v| *v = 0.0);
         let (mut scale, mut stat) = (1.0f64, 0.0f64);
         for k in 0..n {
-            let aty = self.a.col_dot(k, &self.y);
+            let (p0, p1) = (p.colptr[k], p.colptr[k + 1]);
+            let mut g = self.q[k];
+            for (&i, &v) in p.rowval[p0..p1].iter().zip(&p.nzval[p0..p1]) {
+                g += v * x[i];
+            }
+            let (a0, a1) = (a.colptr[k], a.colptr[k + 1]);
+            let xk = x[k];
+            let mut aty = 0.0;
+            for (&r, &v) in a.rowval[a0..a1].iter().zip(&a.nzval[a0..a1]) {
+                aty += v * y[r];
+                sc.ax[r] += v * xk;
+            }
+            sc.g[k] = g;
             sc.aty[k] = aty;
-            scale = scale.max(sc.g[k].abs()).max(aty.abs());
-            sc.rx[k] = if self.st[k] == FREE {
-                -(sc.g[k] + aty)
-            } else {
-                0.0
-            };
-            stat = stat.max(sc.rx[k].abs());
+            let rx = if self.st[k] == FREE { -(g + aty) } else { 0.0 };
+            sc.rx[k] = rx;
+            scale = scale.max(g.abs().max(aty.abs()));
+            stat = stat.max(rx.abs());
         }
-        sc.ax.iter_mut().for_each(|v| *v = 0.0);
-        self.a.mul_add(&self.x, &mut sc.ax);
         let (mut bscale, mut eq) = (1.0f64, 0.0f64);
-        for r in 0..m {
-            sc.ry[r] = self.b[r] - sc.ax[r];
-            bscale = bscale.max(self.b[r].abs()).max(sc.ax[r].abs());
-            eq = eq.max(sc.ry[r].abs());
+        for ((ry, &ax), &b) in sc.ry.iter_mut().zip(&sc.ax).zip(&self.b) {
+            *ry = b - ax;
+            bscale = bscale.max(b.abs().max(ax.abs()));
+            eq = eq.max(ry.abs());
         }
         Residual {
             stat,
@@ -955,7 +1038,8 @@ impl Core {
                 break;
             }
             // At the target, or at the round-off floor (a correction gained < 10×).
-            if rel <= TOL_EQ || rel > MIN_PROGRESS * last {
+            let at_target = stat <= TOL_STAT_DONE && eq <= TOL_EQ_DONE;
+            if at_target || rel > MIN_PROGRESS * last {
                 done = stat <= TOL_KKT && eq <= TOL_EQ_FLOOR;
                 break;
             }
@@ -1033,6 +1117,9 @@ impl Core {
                 }
                 None => Err(e),
             },
+            // The next solves of this outer iteration mostly keep this working set; each
+            // would pay the border (a dense column per item) on top of the factors.
+            Ok(()) if !self.items.is_empty() => self.refactor(),
             ok => ok,
         }
     }
@@ -1250,33 +1337,6 @@ impl Anderson {
     }
 }
 
-fn csc_from_sorted(cols: usize, mut t: Vec<(usize, usize, f64)>) -> Csc {
-    // (col, row, value) → CSC with duplicates summed.
-    t.sort_by_key(|&(c, r, _)| (c, r));
-    let mut colptr = vec![0usize; cols + 1];
-    let mut rowval = Vec::with_capacity(t.len());
-    let mut nzval: Vec<f64> = Vec::with_capacity(t.len());
-    let mut last: Option<(usize, usize)> = None;
-    for &(c, r, v) in &t {
-        if last == Some((c, r)) {
-            *nzval.last_mut().expect("entry exists") += v;
-        } else {
-            rowval.push(r);
-            nzval.push(v);
-            colptr[c + 1] += 1;
-            last = Some((c, r));
-        }
-    }
-    for c in 0..cols {
-        colptr[c + 1] += colptr[c];
-    }
-    Csc {
-        colptr,
-        rowval,
-        nzval,
-    }
-}
-
 /// The active-set backend (see the module documentation).
 ///
 /// Its working set is kept between solves and setups in the original variables' indices;
@@ -1467,6 +1527,7 @@ impl QpBackend for ActiveSetQp {
         if s.len() != self.warm.len() {
             self.core.pen = PENALTY;
         }
+        self.core.equil_warm = false;
         self.warm = s;
         self.core.y.iter_mut().for_each(|v| *v = 0.0);
     }

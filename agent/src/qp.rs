@@ -191,8 +191,13 @@ pub(crate) struct Presolved {
     eliminated: Vec<(usize, usize, f64)>,
     /// Rows as sparse lists (duplicates summed).
     rows: Vec<Vec<(usize, f64)>>,
-    /// Full `P` (upper triangle) for multiplier recovery.
-    p_upper: Triplets,
+    /// Per eliminated row (in `eliminated`'s order), the terms of the stationarity
+    /// residual of its variable: `P` entries `(column, value)` and kept rows' `A` entries
+    /// `(row, value)`. Recovery needs that residual there only.
+    elim_p: Vec<Vec<(usize, f64)>>,
+    elim_a: Vec<Vec<(usize, f64)>>,
+    /// Position in `eliminated` of each variable fixed by a row (`usize::MAX`: none).
+    elim_pos: Vec<usize>,
     /// Presolve proved the constraints inconsistent.
     pub infeasible: bool,
 }
@@ -279,6 +284,31 @@ impl Presolved {
         }
         let mut p_x_fixed = vec![0.0; n];
         data.p_upper.sym_upper_mul_add(&x_fixed, &mut p_x_fixed);
+        let mut elim_pos = vec![usize::MAX; n];
+        for (e, &(_, c, _)) in eliminated.iter().enumerate() {
+            elim_pos[c] = e;
+        }
+        let mut elim_p = vec![Vec::new(); eliminated.len()];
+        let mut elim_a = vec![Vec::new(); eliminated.len()];
+        if !eliminated.is_empty() {
+            let t = &data.p_upper;
+            for k in 0..t.v.len() {
+                let (i, j, v) = (t.i[k], t.j[k], t.v[k]);
+                if elim_pos[i] != usize::MAX {
+                    elim_p[elim_pos[i]].push((j, v));
+                }
+                if i != j && elim_pos[j] != usize::MAX {
+                    elim_p[elim_pos[j]].push((i, v));
+                }
+            }
+            for r in (0..m_eq).filter(|&r| alive[r]) {
+                for &(c, v) in &rows[r] {
+                    if elim_pos[c] != usize::MAX {
+                        elim_a[elim_pos[c]].push((r, v));
+                    }
+                }
+            }
+        }
         Presolved {
             m_eq,
             free: (0..n).filter(|&k| !fixed[k]).collect(),
@@ -287,7 +317,9 @@ impl Presolved {
             kept: (0..m_eq).filter(|&r| alive[r]).collect(),
             eliminated,
             rows,
-            p_upper: data.p_upper.clone(),
+            elim_p,
+            elim_a,
+            elim_pos,
             infeasible,
         }
     }
@@ -348,20 +380,33 @@ impl Presolved {
         if self.eliminated.is_empty() {
             return (x, y);
         }
-        // Stationarity residual g = Px + q + Aᵀy of the kept rows; an eliminated row's
-        // multiplier makes its variable's entry vanish. Later eliminations never touch
-        // earlier-fixed columns' rows, so reverse order resolves each in one pass.
-        let mut g = q.to_vec();
-        self.p_upper.sym_upper_mul_add(&x, &mut g);
-        for &r in &self.kept {
-            for &(c, v) in &self.rows[r] {
-                g[c] += v * y[r];
-            }
-        }
-        for &(r, c, a) in self.eliminated.iter().rev() {
-            y[r] = -g[c] / a;
+        // Stationarity residual g = Px + q + Aᵀy of the kept rows at the eliminated
+        // variables; an eliminated row's multiplier makes its variable's entry vanish.
+        // Later eliminations never touch earlier-fixed columns' rows, so reverse order
+        // resolves each in one pass.
+        let mut g: Vec<f64> = self
+            .eliminated
+            .iter()
+            .enumerate()
+            .map(|(e, &(_, c, _))| {
+                // Accumulated in the order of a full `q + Px + Aᵀy`, term by term.
+                let mut g = q[c];
+                for &(j, v) in &self.elim_p[e] {
+                    g += v * x[j];
+                }
+                for &(r, v) in &self.elim_a[e] {
+                    g += v * y[r];
+                }
+                g
+            })
+            .collect();
+        for (e, &(r, _, a)) in self.eliminated.iter().enumerate().rev() {
+            y[r] = -g[e] / a;
             for &(cc, v) in &self.rows[r] {
-                g[cc] += v * y[r];
+                let pe = self.elim_pos[cc];
+                if pe != usize::MAX {
+                    g[pe] += v * y[r];
+                }
             }
         }
         (x, y)
@@ -657,6 +702,8 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
 pub struct Recording {
     inner: Box<dyn QpBackend>,
     log: std::sync::Arc<std::sync::Mutex<Vec<RecordedSetup>>>,
+    active_set: Option<Vec<i8>>,
+    multipliers: Option<Vec<f64>>,
 }
 
 /// One setup and the linear terms solved with it, in order.
@@ -667,6 +714,32 @@ pub struct RecordedSetup {
     pub data: QpData,
     /// The linear term of each solve.
     pub solves: Vec<Vec<f64>>,
+    /// The working set given (`set_active_set`) since the previous setup, if any.
+    #[serde(default)]
+    pub active_set: Option<Vec<i8>>,
+    /// The multiplier guess given (`set_multipliers`) since the previous setup, if any.
+    #[serde(default)]
+    pub multipliers: Option<Vec<f64>>,
+}
+
+impl RecordedSetup {
+    /// Give `qp` this setup's calls in their order and solve each recorded linear term;
+    /// `each` sees every solution.
+    pub fn replay(&self, qp: &mut dyn QpBackend, mut each: impl FnMut(&QpSolution)) {
+        if let Some(s) = &self.active_set {
+            qp.set_active_set(s.clone());
+        }
+        if let Some(y) = &self.multipliers {
+            qp.set_multipliers(y);
+        }
+        if qp.setup(&self.data).is_err() {
+            return;
+        }
+        for q in &self.solves {
+            qp.update_q(q);
+            each(&qp.solve());
+        }
+    }
 }
 
 impl Recording {
@@ -675,7 +748,12 @@ impl Recording {
         inner: Box<dyn QpBackend>,
         log: std::sync::Arc<std::sync::Mutex<Vec<RecordedSetup>>>,
     ) -> Self {
-        Self { inner, log }
+        Self {
+            inner,
+            log,
+            active_set: None,
+            multipliers: None,
+        }
     }
 }
 
@@ -684,6 +762,8 @@ impl QpBackend for Recording {
         self.log.lock().expect("log lock").push(RecordedSetup {
             data: data.clone(),
             solves: Vec::new(),
+            active_set: self.active_set.take(),
+            multipliers: self.multipliers.take(),
         });
         self.inner.setup(data)
     }
@@ -705,9 +785,11 @@ impl QpBackend for Recording {
         self.inner.active_set()
     }
     fn set_active_set(&mut self, status: Vec<i8>) {
+        self.active_set = Some(status.clone());
         self.inner.set_active_set(status)
     }
     fn set_multipliers(&mut self, y: &[f64]) {
+        self.multipliers = Some(y.to_vec());
         self.inner.set_multipliers(y)
     }
     fn tuning(&self) -> Option<f64> {
