@@ -805,9 +805,10 @@ impl Core {
         let mut dy = vec![0.0; m];
         // The iterate before the last correction, for when that correction did not pay.
         let (mut prev_dx, mut prev_y) = (vec![0.0; n], vec![0.0; m]);
+        let (mut res_x, mut res_y) = (vec![0.0; n], vec![0.0; m]);
         let mut last = f64::INFINITY;
         for step in 0..=MAX_REFINE {
-            let (res_x, res_y, scale) = self.residual(rx, ry, &dx, &y);
+            let scale = self.residual((rx, ry), (&dx, &y), &mut res_x, &mut res_y);
             let err = res_x
                 .iter()
                 .chain(&res_y)
@@ -849,35 +850,50 @@ impl Core {
         }
     }
 
-    /// Residual of the regularized working-set system (zero at fixed rows):
-    /// `rx − P dx − Aᵀy` on free rows and `ry − A dx + M y`.
-    /// Also returns the size of the terms that enter it, against which it is measured.
-    fn residual(&self, rx: &[f64], ry: &[f64], dx: &[f64], y: &[f64]) -> (Vec<f64>, Vec<f64>, f64) {
+    /// Residual of the regularized working-set system (zero at fixed rows) into
+    /// `(res_x, res_y)`: `rx − P dx − Aᵀy` on free rows and `ry − A dx + M y`, in one pass
+    /// over the columns. Returns the size of the terms that enter it, against which it is
+    /// measured.
+    fn residual(
+        &self,
+        (rx, ry): (&[f64], &[f64]),
+        (dx, y): (&[f64], &[f64]),
+        res_x: &mut [f64],
+        res_y: &mut [f64],
+    ) -> f64 {
         let (n, m) = (self.n, self.m);
-        let mut px = vec![0.0; n];
-        self.p.mul_add(dx, &mut px);
-        let mut res_x = vec![0.0; n];
+        let (p, a) = (&self.p, &self.a);
         let mut scale = 1.0f64;
-        for k in 0..n {
-            if self.st[k] == FREE {
-                let aty = self.a.col_dot(k, y);
-                res_x[k] = rx[k] - px[k] - aty;
-                scale = scale.max(rx[k].abs()).max(px[k].abs()).max(aty.abs());
-            }
-        }
-        let mut res_y = ry.to_vec();
         for r in 0..m {
             scale = scale.max(ry[r].abs());
-            res_y[r] += self.m_reg[r] * y[r];
+            res_y[r] = ry[r] + self.m_reg[r] * y[r];
         }
         for k in 0..n {
-            if dx[k] != 0.0 {
-                for (r, a) in self.a.col(k) {
-                    res_y[r] -= a * dx[k];
+            let (a0, a1) = (a.colptr[k], a.colptr[k + 1]);
+            let (rows, vals) = (&a.rowval[a0..a1], &a.nzval[a0..a1]);
+            let dxk = dx[k];
+            if dxk != 0.0 {
+                for (&r, &v) in rows.iter().zip(vals) {
+                    res_y[r] -= v * dxk;
                 }
             }
+            if self.st[k] != FREE {
+                res_x[k] = 0.0;
+                continue;
+            }
+            let (p0, p1) = (p.colptr[k], p.colptr[k + 1]);
+            let mut px = 0.0;
+            for (&i, &v) in p.rowval[p0..p1].iter().zip(&p.nzval[p0..p1]) {
+                px += v * dx[i];
+            }
+            let mut aty = 0.0;
+            for (&r, &v) in rows.iter().zip(vals) {
+                aty += v * y[r];
+            }
+            res_x[k] = rx[k] - px - aty;
+            scale = scale.max(rx[k].abs().max(px.abs()).max(aty.abs()));
         }
-        (res_x, res_y, scale)
+        scale
     }
 
     fn bound(&self, k: usize, side: Status) -> f64 {
