@@ -17,15 +17,13 @@ use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use dyncoop_agent::active_set::{ActiveSetQp, ActiveSetWithFallback};
 use dyncoop_agent::convexify::Convexifier;
 use dyncoop_agent::kinds::{satellites, synced_candidates};
-use dyncoop_agent::qp::{ClarabelQp, QpBackend, RecordedSetup, Recording};
+use dyncoop_agent::qp::{ClarabelQp, QpBackend};
 use dyncoop_agent::solver::outer_qp;
 use dyncoop_agent::team::Team;
 use dyncoop_dynamics::Satellite;
 use dyncoop_protocol::Scenario;
 use nalgebra::SVector;
-use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 fn scenario(name: &str) -> Scenario {
@@ -129,55 +127,10 @@ fn mpc_step(c: &mut Criterion) {
     g.finish();
 }
 
-/// Every agent's QP calls over `steps` closed-loop steps of `s` (plant in the loop, as
-/// `launcher run --in-process`), recorded through the default backend.
-fn record_closed_loop(s: &Scenario, steps: u32) -> Vec<Vec<RecordedSetup>> {
-    let setup = satellites::setup(s);
-    let logs: Vec<Arc<Mutex<Vec<RecordedSetup>>>> =
-        (0..s.agents.len()).map(|_| Arc::default()).collect();
-    let solvers = setup
-        .solvers(s, 0)
-        .into_iter()
-        .zip(&logs)
-        .map(|(v, l)| {
-            let fast = Box::new(ActiveSetWithFallback::new());
-            v.with_backend(Box::new(Recording::new(fast, l.clone())))
-        })
-        .collect();
-    let mut team = Team::new(solvers, Duration::from_secs(600));
-    let dir = std::env::temp_dir().join(format!("dyncoop-qp-replay-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, s, &dir).unwrap();
-    let scaling = setup.model.scaling;
-    for t in 0..steps {
-        let states = plant.states().clone();
-        let x0: Vec<SVector<f64, 4>> = team
-            .ids()
-            .iter()
-            .map(|id| scaling.state_from_si(&states[id]))
-            .collect();
-        let reports = team.step(t, &x0).unwrap();
-        let inputs: BTreeMap<_, _> = team
-            .ids()
-            .into_iter()
-            .zip(&reports)
-            .map(|(id, r)| {
-                (
-                    id,
-                    scaling.input_to_si(&SVector::<f64, 2>::from_column_slice(&r.u0)),
-                )
-            })
-            .collect();
-        plant.step(t, &inputs).unwrap();
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    logs.iter().map(|l| l.lock().unwrap().clone()).collect()
-}
-
 fn qp_replay(c: &mut Criterion) {
     const STEPS: u32 = 11;
     let s = scenario("satellites.toml");
-    let logs = record_closed_loop(&s, STEPS);
+    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, STEPS).unwrap();
     let mut g = c.benchmark_group("qp_replay");
     g.sample_size(10).measurement_time(Duration::from_secs(15));
     for (a, name) in [(0, "end_agent_1"), (2, "middle_agent_3")] {

@@ -7,59 +7,18 @@
 //! then `target/release/examples/qp_replay replay /tmp/qps.bin`.
 
 use dyncoop_agent::active_set::ActiveSetWithFallback;
-use dyncoop_agent::kinds::satellites;
-use dyncoop_agent::qp::{RecordedSetup, Recording};
-use dyncoop_agent::team::Team;
+use dyncoop_agent::qp::RecordedSetup;
 use dyncoop_protocol::Scenario;
-use nalgebra::SVector;
-use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 fn record(scenario: &str, steps: u32, agent: usize, out: &str) -> anyhow::Result<()> {
     let s = Scenario::load(std::path::Path::new(scenario))?;
-    let setup = satellites::setup(&s);
-    let logs: Vec<Arc<Mutex<Vec<RecordedSetup>>>> =
-        (0..s.agents.len()).map(|_| Arc::default()).collect();
-    let solvers = setup
-        .solvers(&s, 0)
-        .into_iter()
-        .zip(&logs)
-        .map(|(v, l)| {
-            let fast = Box::new(ActiveSetWithFallback::new());
-            v.with_backend(Box::new(Recording::new(fast, l.clone())))
-        })
-        .collect();
-    let mut team = Team::new(solvers, Duration::from_secs(600));
-    let dir = std::env::temp_dir().join(format!("dyncoop-qp-record-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, &s, &dir)?;
-    let scaling = setup.model.scaling;
-    for t in 0..steps {
-        let states = plant.states().clone();
-        let x0: Vec<SVector<f64, 4>> = team
-            .ids()
-            .iter()
-            .map(|id| scaling.state_from_si(&states[id]))
-            .collect();
-        let reports = team.step(t, &x0)?;
-        let inputs: BTreeMap<_, _> = team
-            .ids()
-            .into_iter()
-            .zip(&reports)
-            .map(|(id, r)| {
-                let u = SVector::<f64, 2>::from_column_slice(&r.u0);
-                (id, scaling.input_to_si(&u))
-            })
-            .collect();
-        plant.step(t, &inputs)?;
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    let log = logs[agent - 1].lock().expect("log lock").clone();
-    std::fs::write(
-        out,
-        bincode::serde::encode_to_vec(&log, bincode::config::standard())?,
-    )?;
+    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, steps)?;
+    let Some(log) = agent.checked_sub(1).and_then(|a| logs.get(a)) else {
+        anyhow::bail!("agent {agent}: the scenario has agents 1..={}", logs.len());
+    };
+    let bytes = bincode::serde::encode_to_vec(log, bincode::config::standard())?;
+    std::fs::write(out, bytes)?;
     println!("{} setups of agent {agent} written to {out}", log.len());
     Ok(())
 }

@@ -235,3 +235,58 @@ fn dev_shm_bytes() -> u64 {
         })
         .unwrap_or(0)
 }
+
+/// Every agent's QP calls over the first `steps` closed-loop steps of satellite scenario
+/// `s` (the plant in the loop, as `launcher run --in-process`), recorded through the
+/// default backend ([`dyncoop_agent::qp::Recording`]), in the scenario's agent order. The
+/// `qp_replay` benchmark and example replay them.
+pub fn record_satellite_qps(
+    s: &Scenario,
+    steps: u32,
+) -> anyhow::Result<Vec<Vec<dyncoop_agent::qp::RecordedSetup>>> {
+    use dyncoop_agent::active_set::ActiveSetWithFallback;
+    use dyncoop_agent::qp::{RecordedSetup, Recording};
+    use nalgebra::SVector;
+    use std::sync::Mutex;
+    let setup = dyncoop_agent::kinds::satellites::setup(s);
+    let logs: Vec<Arc<Mutex<Vec<RecordedSetup>>>> =
+        (0..s.agents.len()).map(|_| Arc::default()).collect();
+    let solvers = setup
+        .solvers(s, 0)
+        .into_iter()
+        .zip(&logs)
+        .map(|(v, l)| {
+            let fast = Box::new(ActiveSetWithFallback::new());
+            v.with_backend(Box::new(Recording::new(fast, l.clone())))
+        })
+        .collect();
+    let mut team = dyncoop_agent::team::Team::new(solvers, std::time::Duration::from_secs(600));
+    let dir = std::env::temp_dir().join(format!("dyncoop-qp-record-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, s, &dir)?;
+    let scaling = setup.model.scaling;
+    for t in 0..steps {
+        let states = plant.states().clone();
+        let x0: Vec<SVector<f64, 4>> = team
+            .ids()
+            .iter()
+            .map(|id| scaling.state_from_si(&states[id]))
+            .collect();
+        let reports = team.step(t, &x0)?;
+        let inputs: std::collections::BTreeMap<_, _> = team
+            .ids()
+            .into_iter()
+            .zip(&reports)
+            .map(|(id, r)| {
+                let u = SVector::<f64, 2>::from_column_slice(&r.u0);
+                (id, scaling.input_to_si(&u))
+            })
+            .collect();
+        plant.step(t, &inputs)?;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(logs
+        .iter()
+        .map(|l| l.lock().expect("log lock").clone())
+        .collect())
+}
