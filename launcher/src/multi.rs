@@ -267,9 +267,9 @@ pub fn run_processes(
             listen: vec![listen.clone()],
         });
         // For `launcher remove` and for agents joining from elsewhere.
-        std::fs::write(
-            dir.join("zenoh.json"),
-            serde_json::json!({ "listen": listen, "connect": ns.zenoh.as_ref().map(|z| z.local_connect()) })
+        write_whole(
+            &dir.join("zenoh.json"),
+            &serde_json::json!({ "listen": listen, "connect": ns.zenoh.as_ref().map(|z| z.local_connect()) })
                 .to_string(),
         )?;
     }
@@ -439,9 +439,9 @@ fn supervise_inner(
         Some(port) => {
             let live = crate::live::Live::start(s, port)?;
             eprintln!("live view: ws://{} (Foxglove: Open connection)", live.addr);
-            std::fs::write(
-                ctx.dir.join("live.json"),
-                serde_json::json!({ "url": format!("ws://{}", live.addr) }).to_string(),
+            write_whole(
+                &ctx.dir.join("live.json"),
+                &serde_json::json!({ "url": format!("ws://{}", live.addr) }).to_string(),
             )?;
             Some(live)
         }
@@ -966,3 +966,11 @@ impl Supervisor<'_, '_> {
 
 /// SIGINT's number (2 on every Unix this runs on; no libc dependency for one constant).
 const SIGINT: i32 = 2;
+
+/// Write `text` to `path` so that a reader polling for the file (a viewer, `launcher
+/// remove`, a test) sees it whole or not at all: into a sibling, then renamed.
+fn write_whole(path: &Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension("json.part");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
