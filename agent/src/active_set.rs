@@ -49,9 +49,10 @@
 //! since `W₀` are a border `[K₀ V; Vᵀ D]` solved through a small dense Schur complement;
 //! when the border grows past [`MAX_BORDER`] the matrix is refactored.
 
+use crate::ldl_solve::LdlSolve;
 use crate::qp::{
-    bound_scale, validate, ClarabelQp, Presolved, QpBackend, QpData, QpSetupError, QpSolution,
-    QpStatus,
+    bound_scale, validate, ClarabelQp, PresolveCaches, Presolved, QpBackend, QpData, QpSetupError,
+    QpSolution, QpStatus,
 };
 use clarabel::algebra::CscMatrix;
 use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
@@ -189,6 +190,8 @@ struct Core {
     pen: f64,
     m_reg: Vec<f64>,
     fact: Option<QDLDLFactorisation<f64>>,
+    /// `fact`'s factors with the equilibration folded in, laid out for the solves.
+    ldl: LdlSolve,
     /// Working set at the factorization (only free/fixed matters).
     st0: Vec<Status>,
 
@@ -494,14 +497,8 @@ impl Core {
 
     /// `r ← K₀⁻¹ r` through the equilibrated factors.
     fn k0_solve(&mut self, r: &mut [f64]) {
-        for (v, d) in r.iter_mut().zip(&self.equil) {
-            *v *= d;
-        }
-        self.fact.as_mut().expect("factored").solve(r);
+        self.ldl.solve(r);
         self.k0_solves += 1;
-        for (v, d) in r.iter_mut().zip(&self.equil) {
-            *v *= d;
-        }
     }
 
     /// Factor `K₀` for the current working set; the border becomes empty.
@@ -561,6 +558,8 @@ impl Core {
                 );
             }
         }
+        self.ldl
+            .load(self.fact.as_ref().expect("just factored"), &self.equil);
         self.factorizations += 1;
         self.st0.clone_from(&self.st);
         self.items.clear();
@@ -1140,6 +1139,18 @@ impl Core {
         }
     }
 
+    /// The multiplier loop stalled above the equality target at a certified point: plain
+    /// refinement of the final working set ([`Core::same_set_solve`]) usually takes the
+    /// residual the rest of the way (an inequality row's slack sees the equality residual
+    /// as a bound violation); if it does not, the certified point stays.
+    fn polish(&mut self) {
+        let (outer, mu) = (self.outer, self.mu.clone());
+        if !self.same_set_solve() {
+            self.mu = mu;
+        }
+        self.outer = outer;
+    }
+
     fn solve_loop(&mut self, max_changes: u32) -> Result<(), Fail> {
         self.clip();
         self.outer = 0;
@@ -1178,7 +1189,10 @@ impl Core {
             match ok {
                 true if rel <= TOL_EQ || self.outer >= MAX_OUTER => return Ok(()),
                 // Round-off: the next update would not pay.
-                true if slow && rel <= TOL_EQ_FLOOR => return Ok(()),
+                true if slow && rel <= TOL_EQ_FLOOR => {
+                    self.polish();
+                    return Ok(());
+                }
                 false if self.outer >= MAX_OUTER => return Err(Fail::MaxIter),
                 _ => {}
             }
@@ -1368,6 +1382,7 @@ pub struct ActiveSetQp {
     ready: bool,
     /// Multipliers (original rows) for the next setup's first solve.
     y_guess: Vec<f64>,
+    caches: PresolveCaches,
 }
 
 impl ActiveSetQp {
@@ -1441,7 +1456,7 @@ impl ActiveSetQp {
 impl QpBackend for ActiveSetQp {
     fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
         validate(data)?;
-        let pre = Presolved::new(data);
+        let pre = Presolved::with_caches(data, &mut self.caches);
         let red = pre.reduced(data);
         let nr = pre.free.len();
         // Carry the working set over in the reduced indices of this setup.
@@ -1451,9 +1466,10 @@ impl QpBackend for ActiveSetQp {
             vec![FREE; nr]
         };
         self.core.st = st;
-        let mut p_csc = red.p_upper.to_csc();
+        let mut p_csc = self.caches.p.to_csc(&red.p_upper);
         p_csc.m = nr;
-        self.core.load(p_csc, red.a.to_csc(), red.b, red.lb, red.ub);
+        let a_csc = self.caches.a.to_csc(&red.a);
+        self.core.load(p_csc, a_csc, red.b, red.lb, red.ub);
         if self.y_guess.len() == data.b_eq.len() {
             self.core.y = pre.kept.iter().map(|&r| self.y_guess[r]).collect();
         }

@@ -12,7 +12,7 @@
 //! does not change between iterations. The outcome equals the eigenvalue rule up to the
 //! bisection tolerance ([`LAMBDA_TOL`]).
 
-use crate::sparse::Triplets;
+use crate::sparse::{CscCache, Triplets};
 use clarabel::algebra::CscMatrix;
 use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
 
@@ -32,10 +32,13 @@ pub struct ConvexifyInfo {
     pub shift: f64,
 }
 
-/// Stateful convexifier: caches `λ_min` of the last cost-only Hessian it saw.
+/// Stateful convexifier: caches `λ_min` of the last cost-only Hessian it saw, and the
+/// ordering and symbolic factorization of the Lagrangian Hessian's pattern, which is the
+/// same in every outer iteration.
 #[derive(Debug, Default)]
 pub struct Convexifier {
     cache: Option<(u64, f64)>,
+    inertia: ShiftedInertia,
 }
 
 impl Convexifier {
@@ -52,10 +55,17 @@ impl Convexifier {
     ) -> (Triplets, ConvexifyInfo) {
         let mut h = Triplets::new(n, n);
         h.extend_shifted(h_cost, 0, 0);
-        let keep_curvature = !constraints_zero
-            && (!allow_drop
-                || is_pd_shifted(&union(h_cost, h_constraints, n), -DROP_CURVATURE_BELOW));
-        let (lam_min, dropped) = if constraints_zero || !keep_curvature {
+        // Both inertia questions about the Lagrangian (curvature below −1? λ_min below
+        // 1e−8?) are asked of one factorization pattern, loaded once.
+        let keep_curvature = !constraints_zero && {
+            h.extend_shifted(h_constraints, 0, 0);
+            self.inertia.load(&h);
+            !allow_drop || self.inertia.is_pd(-DROP_CURVATURE_BELOW)
+        };
+        let (lam_min, dropped) = if !keep_curvature {
+            h.v.truncate(h_cost.v.len());
+            h.i.truncate(h_cost.v.len());
+            h.j.truncate(h_cost.v.len());
             let key = fingerprint(h_cost);
             let lam = match self.cache {
                 Some((k, l)) if k == key => l,
@@ -66,9 +76,10 @@ impl Convexifier {
                 }
             };
             (lam, !constraints_zero)
+        } else if self.inertia.is_pd(-MIN_EIGENVALUE) {
+            (MIN_EIGENVALUE, false)
         } else {
-            h.extend_shifted(h_constraints, 0, 0);
-            (lambda_min_if_below(&h, n, MIN_EIGENVALUE), false)
+            (lambda_min_with(&mut self.inertia, &h, n), false)
         };
         let shift = if lam_min < MIN_EIGENVALUE {
             MIN_EIGENVALUE - lam_min
@@ -94,13 +105,6 @@ impl Convexifier {
     }
 }
 
-fn union(a: &Triplets, b: &Triplets, n: usize) -> Triplets {
-    let mut h = Triplets::new(n, n);
-    h.extend_shifted(a, 0, 0);
-    h.extend_shifted(b, 0, 0);
-    h
-}
-
 fn fingerprint(t: &Triplets) -> u64 {
     // FNV-1a over the entries: a changed cost Hessian must not reuse a stale eigenvalue.
     let mut hash: u64 = 0xcbf29ce484222325;
@@ -119,22 +123,31 @@ fn fingerprint(t: &Triplets) -> u64 {
 
 /// Whether `H + σI` (H given by its upper triangle) is positive definite.
 pub fn is_pd_shifted(h_upper: &Triplets, sigma: f64) -> bool {
-    ShiftedInertia::new(h_upper).is_pd(sigma)
+    let mut inertia = ShiftedInertia::default();
+    inertia.load(h_upper);
+    inertia.is_pd(sigma)
 }
 
 /// Inertia tests of `H + σI` for many `σ`: the ordering and symbolic factorization of the
-/// pattern are made once, and each `σ` only refactors (a bisection needs ~40 of them).
+/// pattern are made when it changes, and each `σ` only refactors (a bisection needs ~40
+/// of them).
+#[derive(Debug, Default)]
 struct ShiftedInertia {
+    csc: CscCache,
     f: Option<QDLDLFactorisation<f64>>,
-    /// Position of each diagonal entry in the input matrix's values.
+    /// Position of each diagonal entry in the compressed values.
     diag: Vec<usize>,
     /// `H`'s diagonal as stored (duplicates summed).
     base: Vec<f64>,
     values: Vec<f64>,
+    all: Vec<usize>,
+    /// Whether a pattern has been ordered yet.
+    built: bool,
 }
 
 impl ShiftedInertia {
-    fn new(h_upper: &Triplets) -> Self {
+    /// Take `H`'s values (and, when it is new, its pattern).
+    fn load(&mut self, h_upper: &Triplets) {
         let n = h_upper.rows;
         let mut t = Triplets::new(n, n);
         t.extend_shifted(h_upper, 0, 0);
@@ -142,31 +155,34 @@ impl ShiftedInertia {
             // Added last, like the shift it stands for, so sums round the same way.
             t.push(k, k, 0.0);
         }
-        let m: CscMatrix<f64> = t.to_csc();
-        // Upper triangle with sorted rows: a column's diagonal entry is its last.
-        let diag: Vec<usize> = (0..n).map(|k| m.colptr[k + 1] - 1).collect();
-        let base = diag.iter().map(|&p| m.nzval[p]).collect();
-        let settings = QDLDLSettingsBuilder::default()
-            .regularize_enable(false)
-            .logical(true)
-            .build()
-            .expect("static QDLDL settings are valid");
-        Self {
-            f: QDLDLFactorisation::new(&m, Some(settings)).ok(),
-            diag,
-            base,
-            values: vec![0.0; n],
+        let new_pattern = self.csc.pattern_changed(&t);
+        let nnz = self.csc.structure().1.len();
+        if new_pattern || !self.built {
+            self.built = true;
+            let m: CscMatrix<f64> = self.csc.to_csc(&t);
+            // Upper triangle with sorted rows: a column's diagonal entry is its last.
+            self.diag = (0..n).map(|k| m.colptr[k + 1] - 1).collect();
+            let settings = QDLDLSettingsBuilder::default()
+                .regularize_enable(false)
+                .logical(true)
+                .build()
+                .expect("static QDLDL settings are valid");
+            self.f = QDLDLFactorisation::new(&m, Some(settings)).ok();
+            self.all = (0..nnz).collect();
+            self.values = vec![0.0; nnz];
         }
+        self.csc.values_into(&t, &mut self.values);
+        self.base = self.diag.iter().map(|&p| self.values[p]).collect();
     }
 
     fn is_pd(&mut self, sigma: f64) -> bool {
         let Some(f) = self.f.as_mut() else {
             return false;
         };
-        for (v, b) in self.values.iter_mut().zip(&self.base) {
-            *v = b + sigma;
+        for (&p, b) in self.diag.iter().zip(&self.base) {
+            self.values[p] = b + sigma;
         }
-        f.update_values(&self.diag, &self.values);
+        f.update_values(&self.all, &self.values);
         let n = self.diag.len();
         match f.refactor() {
             Ok(()) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
@@ -188,7 +204,9 @@ fn inf_norm(h_upper: &Triplets, n: usize) -> f64 {
 
 /// Smallest eigenvalue by inertia bisection on the Gershgorin interval.
 pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
-    lambda_min_with(&mut ShiftedInertia::new(h_upper), h_upper, n)
+    let mut inertia = ShiftedInertia::default();
+    inertia.load(h_upper);
+    lambda_min_with(&mut inertia, h_upper, n)
 }
 
 fn lambda_min_with(inertia: &mut ShiftedInertia, h_upper: &Triplets, n: usize) -> f64 {
@@ -205,16 +223,6 @@ fn lambda_min_with(inertia: &mut ShiftedInertia, h_upper: &Triplets, n: usize) -
         }
     }
     0.5 * (lo + hi)
-}
-
-/// `λ_min` if it is below `threshold`, else `threshold` (one factorization when it is not).
-fn lambda_min_if_below(h_upper: &Triplets, n: usize, threshold: f64) -> f64 {
-    let mut inertia = ShiftedInertia::new(h_upper);
-    if inertia.is_pd(-threshold) {
-        threshold
-    } else {
-        lambda_min_with(&mut inertia, h_upper, n)
-    }
 }
 
 #[cfg(test)]

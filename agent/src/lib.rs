@@ -15,6 +15,7 @@
 pub mod active_set;
 pub mod convexify;
 pub mod kinds;
+pub mod ldl_solve;
 pub mod nlp;
 pub mod oracle;
 pub mod problem;

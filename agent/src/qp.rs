@@ -9,7 +9,7 @@
 //! The backends themselves take equality rows and bounds only; [`InequalityRows`] gives
 //! any of them general inequality rows through slack variables.
 
-use crate::sparse::Triplets;
+use crate::sparse::{CscCache, Triplets};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
@@ -202,6 +202,16 @@ pub(crate) struct Presolved {
     pub infeasible: bool,
 }
 
+/// The patterns of a setup's sparse conversions (rows of `A`, and the reduced `P` and `A`
+/// in compressed columns), kept from one setup to the next: in a run they are the same
+/// every outer iteration, and sorting them was a fifth of a setup.
+#[derive(Debug, Clone, Default)]
+pub struct PresolveCaches {
+    pub(crate) a_rows: CscCache,
+    pub(crate) p: CscCache,
+    pub(crate) a: CscCache,
+}
+
 /// The reduced problem in the free variables (unscaled).
 pub(crate) struct Reduced {
     pub p_upper: Triplets,
@@ -215,6 +225,12 @@ impl Presolved {
     /// Eliminate fixed variables, then repeatedly singleton rows (fixing their variable)
     /// and empty rows (checked for consistency).
     pub fn new(data: &QpData) -> Self {
+        Self::with_caches(data, &mut PresolveCaches::default())
+    }
+
+    /// [`Presolved::new`], with the sparse conversions' patterns kept in `caches` (a
+    /// backend set up once per outer iteration sees the same patterns every time).
+    pub fn with_caches(data: &QpData, caches: &mut PresolveCaches) -> Self {
         let n = data.q.len();
         let m_eq = data.b_eq.len();
         let mut rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m_eq];
@@ -223,7 +239,7 @@ impl Presolved {
             for k in 0..data.a_eq.v.len() {
                 t.push_unchecked(data.a_eq.j[k], data.a_eq.i[k], data.a_eq.v[k]);
             }
-            let csr = t.to_csc(); // columns of Aᵀ = rows of A, sorted and summed
+            let csr = caches.a_rows.to_csc(&t); // columns of Aᵀ = rows of A, sorted and summed
             for (r, row) in rows.iter_mut().enumerate() {
                 for p in csr.colptr[r]..csr.colptr[r + 1] {
                     if csr.nzval[p] != 0.0 {

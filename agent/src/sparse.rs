@@ -124,9 +124,138 @@ impl Triplets {
     }
 }
 
+/// [`Triplets::to_csc`] for a sequence of matrices with one pattern (the same `(i, j)`
+/// in the same order): the sort and merge are done when the pattern changes, and each
+/// conversion only places and sums the values, in the order `to_csc` sums them.
+#[derive(Debug, Clone, Default)]
+pub struct CscCache {
+    rows: usize,
+    cols: usize,
+    i: Vec<usize>,
+    j: Vec<usize>,
+    colptr: Vec<usize>,
+    rowval: Vec<usize>,
+    /// Per triplet: its entry in the compressed form, and whether it is that entry's
+    /// first term (assigned rather than added, as `to_csc` does).
+    pos: Vec<usize>,
+    first: Vec<bool>,
+}
+
+impl CscCache {
+    /// `t` in compressed-column form, equal to `t.to_csc()`.
+    pub fn to_csc(&mut self, t: &Triplets) -> CscMatrix<f64> {
+        let mut val = vec![0.0; self.pattern(t)];
+        self.values_into(t, &mut val);
+        CscMatrix::new(
+            self.rows,
+            self.cols,
+            self.colptr.clone(),
+            self.rowval.clone(),
+            val,
+        )
+    }
+
+    /// Make `t`'s pattern the cached one; returns the number of compressed entries and
+    /// whether the pattern was new.
+    pub fn pattern(&mut self, t: &Triplets) -> usize {
+        self.pattern_changed(t);
+        self.rowval.len()
+    }
+
+    /// Like [`CscCache::pattern`]; true when `t`'s pattern differs from the cached one.
+    pub fn pattern_changed(&mut self, t: &Triplets) -> bool {
+        if t.rows == self.rows && t.cols == self.cols && t.i == self.i && t.j == self.j {
+            return false;
+        }
+        let nnz = t.v.len();
+        let mut start = vec![0usize; t.cols + 1];
+        for &j in &t.j {
+            start[j + 1] += 1;
+        }
+        for c in 0..t.cols {
+            start[c + 1] += start[c];
+        }
+        // Triplets by column in input order, then (stably) by row within each column.
+        let mut by_col = vec![0usize; nnz];
+        let mut next = start.clone();
+        for k in 0..nnz {
+            by_col[next[t.j[k]]] = k;
+            next[t.j[k]] += 1;
+        }
+        self.colptr = vec![0usize; t.cols + 1];
+        self.rowval.clear();
+        self.pos = vec![0; nnz];
+        self.first = vec![false; nnz];
+        for c in 0..t.cols {
+            let col = &mut by_col[start[c]..start[c + 1]];
+            col.sort_by_key(|&k| t.i[k]);
+            let mut last: Option<usize> = None;
+            for &k in col.iter() {
+                if last != Some(t.i[k]) {
+                    self.rowval.push(t.i[k]);
+                    self.first[k] = true;
+                    last = Some(t.i[k]);
+                }
+                self.pos[k] = self.rowval.len() - 1;
+            }
+            self.colptr[c + 1] = self.rowval.len();
+        }
+        self.rows = t.rows;
+        self.cols = t.cols;
+        self.i.clone_from(&t.i);
+        self.j.clone_from(&t.j);
+        true
+    }
+
+    /// Column pointers and row indices of the cached pattern.
+    pub fn structure(&self) -> (&[usize], &[usize]) {
+        (&self.colptr, &self.rowval)
+    }
+
+    /// The compressed values of `t`, whose pattern must be the cached one.
+    pub fn values_into(&self, t: &Triplets, val: &mut [f64]) {
+        debug_assert!(t.i == self.i && t.j == self.j, "pattern not cached");
+        for (k, &v) in t.v.iter().enumerate() {
+            let p = self.pos[k];
+            if self.first[k] {
+                val[p] = v;
+            } else {
+                val[p] += v;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The cache gives `to_csc`'s answer bit for bit, across value changes and a pattern
+    /// change.
+    #[test]
+    fn csc_cache_equals_to_csc_works() {
+        let mut t = Triplets::new(4, 3);
+        for (i, j, v) in [
+            (2, 0, 1.5),
+            (0, 0, 2.0),
+            (2, 0, -0.0),
+            (3, 2, 0.1),
+            (1, 1, 0.0),
+        ] {
+            t.push(i, j, v);
+        }
+        let mut cache = CscCache::default();
+        for scale in [1.0, -3.0] {
+            t.v.iter_mut().for_each(|v| *v *= scale);
+            let (a, b) = (cache.to_csc(&t), t.to_csc());
+            assert_eq!((a.colptr, a.rowval), (b.colptr, b.rowval));
+            let bits = |m: &[f64]| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a.nzval), bits(&b.nzval));
+        }
+        t.push(0, 2, 4.0);
+        let (a, b) = (cache.to_csc(&t), t.to_csc());
+        assert_eq!((a.colptr, a.rowval, a.nzval), (b.colptr, b.rowval, b.nzval));
+    }
 
     #[test]
     fn triplets_to_csc_sums_duplicates_works() {
