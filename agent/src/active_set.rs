@@ -94,11 +94,13 @@ const TOL_EQ: f64 = 1e-16;
 /// residuals. Stationarity: a few units above the round-off floor seen on the satellites'
 /// QPs (3e-15), where a further correction costs a back-substitution and gains nothing;
 /// inside ADMM the previous solution often meets it already (a consensus that has
-/// settled). The equality residual keeps the multiplier loop's target ([`TOL_EQ`]): it is
-/// priced by large multipliers, and it is how far an inequality row's slack may sit from
-/// its row (1e-15 let rows exceed their sides by 2e-12 in the unit tests).
+/// settled). Equality: ten ulps of the rows' size. At 1e-16 (the multiplier loop's
+/// [`TOL_EQ`]) half of the satellites' same-set QPs paid a second correction for the last
+/// digit and a third of those stalled at the floor anyway. An inequality row's slack sees
+/// this residual as a bound violation, which is why [`crate::qp::InequalityRows`] scales
+/// narrow rows by their width.
 const TOL_STAT_DONE: f64 = 1e-14;
-const TOL_EQ_DONE: f64 = 1e-16;
+const TOL_EQ_DONE: f64 = 1e-15;
 /// Below this relative residual a slow outer iteration means round-off, not a small `μ`.
 const TOL_EQ_FLOOR: f64 = 1e-13;
 /// Multiplier updates at most; a solve still certified there is returned.

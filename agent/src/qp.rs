@@ -609,12 +609,18 @@ impl QpBackend for ClarabelQp {
 /// active-set backend orders each one right after its row, so that the zero diagonal is
 /// never a pivot. Their multipliers are the equality multipliers of the slack rows. Without
 /// rows the data goes through unchanged.
+///
+/// A slack row is scaled by `1 / min(1, u − l)`: the backend drives equality residuals to
+/// round-off relative to their rows' size, and an unscaled narrow row would see that
+/// residual as a violation of its bounds large against their width.
 pub struct InequalityRows<B> {
     inner: B,
     n: usize,
     m_eq: usize,
     m_in: usize,
     q: Vec<f64>,
+    /// Per inequality row, the factor its slack row is multiplied by.
+    row_scale: Vec<f64>,
 }
 
 impl<B: QpBackend> InequalityRows<B> {
@@ -626,12 +632,32 @@ impl<B: QpBackend> InequalityRows<B> {
             m_eq: 0,
             m_in: 0,
             q: Vec::new(),
+            row_scale: Vec::new(),
         }
     }
 }
 
 /// The slack form of `data` (see [`InequalityRows`]).
 pub fn slack_form(data: &QpData) -> QpData {
+    slack_form_scaled(data, &vec![1.0; data.m_in()])
+}
+
+/// The factor of each slack row: `1 / (u − l)` for a two-sided row narrower than 1.
+fn slack_row_scale(data: &QpData) -> Vec<f64> {
+    (0..data.m_in())
+        .map(|r| {
+            let w = data.u_in[r] - data.l_in[r];
+            if w.is_finite() && w > 0.0 && w < 1.0 {
+                1.0 / w
+            } else {
+                1.0
+            }
+        })
+        .collect()
+}
+
+/// The slack form with slack row `r` multiplied by `scale[r]`.
+fn slack_form_scaled(data: &QpData, scale: &[f64]) -> QpData {
     let (n, m_eq, m_in) = (data.q.len(), data.b_eq.len(), data.m_in());
     let mut p = data.p_upper.clone();
     p.rows = n + m_in;
@@ -644,10 +670,11 @@ pub fn slack_form(data: &QpData) -> QpData {
     a.rows = m_eq + m_in;
     a.cols = n + m_in;
     for k in 0..data.a_in.v.len() {
-        a.push(m_eq + data.a_in.i[k], data.a_in.j[k], data.a_in.v[k]);
+        let r = data.a_in.i[k];
+        a.push(m_eq + r, data.a_in.j[k], data.a_in.v[k] * scale[r]);
     }
-    for r in 0..m_in {
-        a.push(m_eq + r, n + r, -1.0);
+    for (r, &c) in scale.iter().enumerate() {
+        a.push(m_eq + r, n + r, -c);
     }
     let mut q = data.q.clone();
     q.resize(n + m_in, 0.0);
@@ -673,7 +700,8 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
             return self.inner.setup(data);
         }
         validate(data)?;
-        let slack = slack_form(data);
+        self.row_scale = slack_row_scale(data);
+        let slack = slack_form_scaled(data, &self.row_scale);
         self.q.clone_from(&slack.q);
         self.inner.setup(&slack)
     }
@@ -689,6 +717,9 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
         if self.m_in > 0 {
             sol.x.truncate(self.n);
             sol.y_in = sol.y_eq.split_off(self.m_eq.min(sol.y_eq.len()));
+            for (y, c) in sol.y_in.iter_mut().zip(&self.row_scale) {
+                *y *= c;
+            }
         }
         sol.y_in.resize(self.m_in, 0.0);
         sol
@@ -702,7 +733,14 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
     }
     /// `y` holds the equality multipliers, then the inequality rows'.
     fn set_multipliers(&mut self, y: &[f64]) {
-        self.inner.set_multipliers(y)
+        if self.row_scale.is_empty() || y.len() != self.m_eq + self.row_scale.len() {
+            return self.inner.set_multipliers(y);
+        }
+        let mut scaled = y.to_vec();
+        for (y, c) in scaled[self.m_eq..].iter_mut().zip(&self.row_scale) {
+            *y /= c;
+        }
+        self.inner.set_multipliers(&scaled)
     }
     fn tuning(&self) -> Option<f64> {
         self.inner.tuning()
