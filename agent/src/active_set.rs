@@ -230,6 +230,11 @@ struct Core {
     p_src: Vec<usize>,
     /// Whether `equil` may start the next setup's equilibration.
     equil_warm: bool,
+    /// The scratch residual is the exact residual of the current point, working set and
+    /// `carry_q` (set by a certified same-set solve; any other change of the point, the
+    /// working set or the data clears it).
+    carry: bool,
+    carry_q: Vec<f64>,
 }
 
 /// The largest entries of a KKT residual ([`Core::exact_residual`]) and the sizes of
@@ -316,6 +321,7 @@ impl Core {
     ) {
         let n = lb.len();
         let m = b.len();
+        self.carry = false;
         // The pattern is the same from setup to setup (it changes when the Lagrangian
         // Hessian first gets constraint curvature, and where presolve eliminates other
         // rows): then only the values are copied. The pattern work was half a setup.
@@ -959,13 +965,17 @@ impl Core {
 
     /// Clip the free variables into their bounds (they may sit outside by up to the primal
     /// tolerance) and put the fixed ones on theirs.
-    fn clip(&mut self) {
+    fn clip(&mut self) -> bool {
+        let mut moved = false;
         for k in 0..self.n {
-            self.x[k] = match self.st[k] {
+            let v = match self.st[k] {
                 FREE => self.x[k].clamp(self.lb[k], self.ub[k]),
                 side => self.bound(k, side),
             };
+            moved |= v != self.x[k];
+            self.x[k] = v;
         }
+        moved
     }
 
     /// Check the KKT conditions of the current point (the multipliers' signs were checked
@@ -976,6 +986,39 @@ impl Core {
         let r = self.exact_residual(&mut sc);
         self.scratch = sc;
         (r.certified(), r.eq, r.eq / r.bscale)
+    }
+
+    /// [`Core::exact_residual`] of the current point for the current `q`, from the scratch
+    /// residual of the same point for `carry_q`: only `q` moved, so `g` and the
+    /// stationarity residual move by `Δq` and the rest stands. An O(n + m) update instead of
+    /// a pass over `P` and `A`; it differs from a fresh residual by the round-off of one
+    /// addition per entry.
+    fn carried_residual(&self, sc: &mut Scratch) -> Residual {
+        let (mut scale, mut stat) = (1.0f64, 0.0f64);
+        for k in 0..self.n {
+            let dq = self.q[k] - self.carry_q[k];
+            let g = sc.g[k] + dq;
+            sc.g[k] = g;
+            let rx = if self.st[k] == FREE {
+                -(g + sc.aty[k])
+            } else {
+                0.0
+            };
+            sc.rx[k] = rx;
+            scale = scale.max(g.abs().max(sc.aty[k].abs()));
+            stat = stat.max(rx.abs());
+        }
+        let (mut bscale, mut eq) = (1.0f64, 0.0f64);
+        for ((ry, ax), b) in sc.ry.iter().zip(&sc.ax).zip(&self.b) {
+            bscale = bscale.max(b.abs().max(ax.abs()));
+            eq = eq.max(ry.abs());
+        }
+        Residual {
+            stat,
+            scale,
+            eq,
+            bscale,
+        }
     }
 
     /// The KKT residual of the current point on the working set, into `sc`: `g = Px + q`,
@@ -1040,7 +1083,8 @@ impl Core {
     /// not contract, which the progress test sees after one correction.
     fn same_set_solve(&mut self) -> bool {
         let (n, m) = (self.n, self.m);
-        self.clip();
+        let moved = self.clip();
+        let mut carried = std::mem::take(&mut self.carry) && !moved && self.carry_q.len() == n;
         let mut sc = std::mem::take(&mut self.scratch);
         sc.resize(n, m);
         sc.x0.copy_from_slice(&self.x);
@@ -1048,7 +1092,11 @@ impl Core {
         let mut last = f64::INFINITY;
         let mut done = false;
         for it in 0..=MAX_REFINE {
-            let r = self.exact_residual(&mut sc);
+            let r = if std::mem::take(&mut carried) {
+                self.carried_residual(&mut sc)
+            } else {
+                self.exact_residual(&mut sc)
+            };
             let (stat, eq) = (r.stat / r.scale, r.eq / r.bscale);
             let rel = stat.max(eq);
             if !rel.is_finite() {
@@ -1107,6 +1155,8 @@ impl Core {
         }
         if done {
             self.outer = 1;
+            self.carry = true;
+            self.carry_q.clone_from(&self.q);
         } else {
             self.x.copy_from_slice(&sc.x0);
             self.y.copy_from_slice(&sc.y0);
@@ -1398,6 +1448,7 @@ impl ActiveSetQp {
     /// multiplier of the right sign and clear size (an interior-point solution touches no
     /// bound exactly, and at the satellites' degenerate vertices many touch with none).
     pub fn start_from(&mut self, data: &QpData, x: &[f64], y: &[f64]) {
+        self.core.carry = false;
         let n = x.len();
         let mut g = data.q.clone();
         data.p_upper.sym_upper_mul_add(x, &mut g);
@@ -1448,6 +1499,7 @@ impl ActiveSetQp {
     /// Forget the point, the multipliers and the working set.
     fn reset(&mut self) {
         let c = &mut self.core;
+        c.carry = false;
         c.st = vec![FREE; c.n];
         c.x = vec![0.0; c.n];
         c.y = vec![0.0; c.m];
@@ -1558,6 +1610,7 @@ impl QpBackend for ActiveSetQp {
     /// [`PENALTY`] costs each step's first QP several refactorizations. A rolled-back
     /// step sets it back with [`QpBackend::set_tuning`].
     fn set_active_set(&mut self, s: Vec<i8>) {
+        self.core.carry = false;
         if s.len() != self.warm.len() {
             self.core.pen = PENALTY;
         }
