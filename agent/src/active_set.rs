@@ -1008,6 +1008,12 @@ impl Core {
             scale = scale.max(g.abs().max(sc.aty[k].abs()));
             stat = stat.max(rx.abs());
         }
+        self.with_equality_part(sc, stat, scale)
+    }
+
+    /// `Residual` from its stationarity part and the equality residual `ry` (with `ax`)
+    /// already in `sc`.
+    fn with_equality_part(&self, sc: &Scratch, stat: f64, scale: f64) -> Residual {
         let (mut bscale, mut eq) = (1.0f64, 0.0f64);
         for ((ry, ax), b) in sc.ry.iter().zip(&sc.ax).zip(&self.b) {
             bscale = bscale.max(b.abs().max(ax.abs()));
@@ -1054,18 +1060,10 @@ impl Core {
             scale = scale.max(g.abs().max(aty.abs()));
             stat = stat.max(rx.abs());
         }
-        let (mut bscale, mut eq) = (1.0f64, 0.0f64);
         for ((ry, &ax), &b) in sc.ry.iter_mut().zip(&sc.ax).zip(&self.b) {
             *ry = b - ax;
-            bscale = bscale.max(b.abs().max(ax.abs()));
-            eq = eq.max(ry.abs());
         }
-        Residual {
-            stat,
-            scale,
-            eq,
-            bscale,
-        }
+        self.with_equality_part(sc, stat, scale)
     }
 
     /// The exact KKT point of the current working set, by iterative refinement of the
