@@ -32,10 +32,10 @@
 //! **Why it is fast here.** Inside ADMM only `q` changes, and the optimal working set
 //! mostly stays the same. So a solve first tries the working set it has: the exact KKT
 //! point of that set, by iterative refinement of the *unregularized* system from the
-//! previous solution with the regularized factors (`Core::same_set_solve`), is 0.7
+//! previous solution with the regularized factors (`Core::same_set_solve`), is 0.7–0.9
 //! back-substitutions on average (a settled consensus needs none), and when its bounds and
-//! multiplier signs hold it is the answer (98 % of the paper's satellite QPs). Only otherwise does the method of
-//! multipliers above run. Across outer iterations the matrices change but the working set,
+//! multiplier signs hold it is the answer (98 % of the paper's satellite QPs). Only
+//! otherwise does the method of multipliers above run. Across outer iterations the matrices change but the working set,
 //! the multipliers and the penalty are kept; across steps the caller shifts the working
 //! set by one stage.
 //!
@@ -1070,7 +1070,7 @@ impl Core {
     /// *unregularized* system with the regularized factors, from the current point and
     /// multipliers. Inside ADMM only `q` moves and the optimal working set mostly stays;
     /// then the answer is the previous solution itself or one correction of it, rarely a
-    /// second for the factors' digits (0.7 back-substitutions on average for the
+    /// second for the factors' digits (0.7–0.9 back-substitutions on average for the
     /// satellites), where the multiplier loop of [`Core::solve_loop`] takes two outer
     /// iterations of a refined solve each (6.5).
     ///

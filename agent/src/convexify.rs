@@ -53,19 +53,28 @@ impl Convexifier {
         constraints_zero: bool,
         allow_drop: bool,
     ) -> (Triplets, ConvexifyInfo) {
+        // The result's layout: the cost Hessian, the constraint curvature (kept as zeros
+        // when dropped, so the QP's pattern never changes), then the diagonal the shift
+        // goes on. The inertia tests read the same triplets, the diagonal standing for
+        // their shift.
         let mut h = Triplets::new(n, n);
         h.extend_shifted(h_cost, 0, 0);
+        let n_cost = h.v.len();
+        if !constraints_zero {
+            h.extend_shifted(h_constraints, 0, 0);
+        }
+        let n_lag = h.v.len();
+        for k in 0..n {
+            h.push(k, k, 0.0);
+        }
         // Both inertia questions about the Lagrangian (curvature below −1? λ_min below
         // 1e−8?) are asked of one factorization pattern, loaded once.
         let keep_curvature = !constraints_zero && {
-            h.extend_shifted(h_constraints, 0, 0);
-            self.inertia.load(&h);
+            self.inertia.load_with_diagonal(&h);
             !allow_drop || self.inertia.is_pd(-DROP_CURVATURE_BELOW)
         };
         let (lam_min, dropped) = if !keep_curvature {
-            h.v.truncate(h_cost.v.len());
-            h.i.truncate(h_cost.v.len());
-            h.j.truncate(h_cost.v.len());
+            h.v[n_cost..n_lag].fill(0.0);
             let key = fingerprint(h_cost);
             let lam = match self.cache {
                 Some((k, l)) if k == key => l,
@@ -86,15 +95,7 @@ impl Convexifier {
         } else {
             0.0
         };
-        if dropped {
-            // Keep the constraint pattern (as zeros) so the QP structure never changes.
-            for k in 0..h_constraints.v.len() {
-                h.push(h_constraints.i[k], h_constraints.j[k], 0.0);
-            }
-        }
-        for k in 0..n {
-            h.push(k, k, shift);
-        }
+        h.v[n_lag..].fill(shift);
         (
             h,
             ConvexifyInfo {
@@ -139,7 +140,10 @@ struct ShiftedInertia {
     diag: Vec<usize>,
     /// `H`'s diagonal as stored (duplicates summed).
     base: Vec<f64>,
+    /// The compressed values, unshifted.
     values: Vec<f64>,
+    /// The diagonal of the last test, `base + σ`.
+    shifted: Vec<f64>,
     all: Vec<usize>,
     /// Whether a pattern has been ordered yet.
     built: bool,
@@ -152,14 +156,25 @@ impl ShiftedInertia {
         let mut t = Triplets::new(n, n);
         t.extend_shifted(h_upper, 0, 0);
         for k in 0..n {
-            // Added last, like the shift it stands for, so sums round the same way.
             t.push(k, k, 0.0);
         }
-        let new_pattern = self.csc.pattern_changed(&t);
+        self.load_with_diagonal(&t);
+    }
+
+    /// [`ShiftedInertia::load`] for triplets whose last `n` entries are the diagonal,
+    /// `(k, k)` in order, with value 0 (the shift stands for them, so sums round the same
+    /// way).
+    fn load_with_diagonal(&mut self, t: &Triplets) {
+        let n = t.rows;
+        debug_assert!((0..n).all(|k| {
+            let e = t.v.len() - n + k;
+            t.i[e] == k && t.j[e] == k && t.v[e] == 0.0
+        }));
+        let new_pattern = self.csc.pattern_changed(t);
         let nnz = self.csc.structure().1.len();
         if new_pattern || !self.built {
             self.built = true;
-            let m: CscMatrix<f64> = self.csc.to_csc(&t);
+            let m: CscMatrix<f64> = self.csc.to_csc(t);
             // Upper triangle with sorted rows: a column's diagonal entry is its last.
             self.diag = (0..n).map(|k| m.colptr[k + 1] - 1).collect();
             let settings = QDLDLSettingsBuilder::default()
@@ -170,19 +185,24 @@ impl ShiftedInertia {
             self.f = QDLDLFactorisation::new(&m, Some(settings)).ok();
             self.all = (0..nnz).collect();
             self.values = vec![0.0; nnz];
+            self.shifted = vec![0.0; n];
         }
-        self.csc.values_into(&t, &mut self.values);
+        self.csc.values_into(t, &mut self.values);
         self.base = self.diag.iter().map(|&p| self.values[p]).collect();
+        // The off-diagonal values once; each shift then updates the diagonal only.
+        if let Some(f) = self.f.as_mut() {
+            f.update_values(&self.all, &self.values);
+        }
     }
 
     fn is_pd(&mut self, sigma: f64) -> bool {
         let Some(f) = self.f.as_mut() else {
             return false;
         };
-        for (&p, b) in self.diag.iter().zip(&self.base) {
-            self.values[p] = b + sigma;
+        for (v, b) in self.shifted.iter_mut().zip(&self.base) {
+            *v = b + sigma;
         }
-        f.update_values(&self.all, &self.values);
+        f.update_values(&self.diag, &self.shifted);
         let n = self.diag.len();
         match f.refactor() {
             Ok(()) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
