@@ -13,6 +13,12 @@ use clarabel::qdldl::QDLDLFactorisation;
 
 /// `L` by rows and by columns (unit diagonal not stored), `D⁻¹`, and the permutation with
 /// the scaling folded in, all in the factorization's (permuted) order.
+///
+/// The rows (forward) and columns (backward) are stored and visited level by level of
+/// their dependency graph rather than in index order: consecutive unknowns of one level
+/// never depend on each other, so the processor overlaps their dot products instead of
+/// waiting for each result before the next gather. Each unknown is still computed by the
+/// same operations in the same order, so the result is bit for bit the index-order one.
 #[derive(Debug, Default, Clone)]
 pub struct LdlSolve {
     n: usize,
@@ -20,16 +26,65 @@ pub struct LdlSolve {
     perm: Vec<u32>,
     /// `scale[perm[i]]` at position `i`.
     scale: Vec<f64>,
-    col_ptr: Vec<u32>,
-    col_idx: Vec<u32>,
-    col_val: Vec<f64>,
-    row_ptr: Vec<u32>,
-    row_idx: Vec<u32>,
-    row_val: Vec<f64>,
-    /// Per column entry of `L`: its position in the row layout.
-    to_row: Vec<u32>,
+    /// Column pattern of the last load, to recognise a repeated pattern.
+    col_ptr: Vec<usize>,
+    col_idx: Vec<usize>,
+    fwd: Schedule,
+    bwd: Schedule,
+    /// Per column entry of `L`: its positions in the forward and backward layouts.
+    to_fwd: Vec<u32>,
+    to_bwd: Vec<u32>,
     dinv: Vec<f64>,
     work: Vec<f64>,
+}
+
+/// One substitution's dot products in visiting order: `at[k]` is the unknown the `k`-th
+/// product updates, from the entries `ptr[k]..ptr[k + 1]`.
+#[derive(Debug, Default, Clone)]
+struct Schedule {
+    at: Vec<u32>,
+    ptr: Vec<u32>,
+    idx: Vec<u32>,
+    val: Vec<f64>,
+}
+
+impl Schedule {
+    /// Lay out `lists[i]` (the unknowns that unknown `i` reads, with their entries of `L`)
+    /// in the order of `order`; `to[e]` receives the position of entry `e`.
+    fn build(order: &[u32], lists: &[Vec<(u32, u32)>], to: &mut [u32]) -> Self {
+        let nnz: usize = lists.iter().map(Vec::len).sum();
+        let mut s = Schedule {
+            at: order.to_vec(),
+            ptr: Vec::with_capacity(order.len() + 1),
+            idx: Vec::with_capacity(nnz),
+            val: vec![0.0; nnz],
+        };
+        s.ptr.push(0);
+        for &i in order {
+            for &(j, e) in &lists[i as usize] {
+                to[e as usize] = s.idx.len() as u32;
+                s.idx.push(j);
+            }
+            s.ptr.push(s.idx.len() as u32);
+        }
+        s
+    }
+}
+
+/// Unknowns ordered by level (an unknown's level is one more than the highest level of
+/// those it reads), by index within a level.
+fn level_order(lists: &[Vec<(u32, u32)>], visit: impl Iterator<Item = usize>) -> Vec<u32> {
+    let mut level = vec![0u32; lists.len()];
+    for i in visit {
+        level[i] = lists[i]
+            .iter()
+            .map(|&(j, _)| level[j as usize] + 1)
+            .max()
+            .unwrap_or(0);
+    }
+    let mut order: Vec<u32> = (0..lists.len() as u32).collect();
+    order.sort_by_key(|&i| (level[i as usize], i));
+    order
 }
 
 impl LdlSolve {
@@ -41,18 +96,8 @@ impl LdlSolve {
         assert_eq!(scale.len(), n, "one scale per unknown");
         let l = &f.L;
         let same = self.n == n
-            && self.col_ptr.len() == n + 1
-            && self.col_idx.len() == l.rowval.len()
-            && self
-                .col_ptr
-                .iter()
-                .zip(&l.colptr)
-                .all(|(&a, &b)| a as usize == b)
-            && self
-                .col_idx
-                .iter()
-                .zip(&l.rowval)
-                .all(|(&a, &b)| a as usize == b)
+            && self.col_ptr == l.colptr
+            && self.col_idx == l.rowval
             && self
                 .perm
                 .iter()
@@ -62,8 +107,8 @@ impl LdlSolve {
             self.build_pattern(f);
         }
         for (k, &v) in l.nzval.iter().enumerate() {
-            self.col_val[k] = v;
-            self.row_val[self.to_row[k] as usize] = v;
+            self.fwd.val[self.to_fwd[k] as usize] = v;
+            self.bwd.val[self.to_bwd[k] as usize] = v;
         }
         self.dinv.copy_from_slice(&f.Dinv);
         for (s, &p) in self.scale.iter_mut().zip(&self.perm) {
@@ -92,29 +137,23 @@ impl LdlSolve {
         self.n = n;
         self.perm = f.perm.iter().map(|&p| p as u32).collect();
         self.scale = vec![0.0; n];
-        self.col_ptr = l.colptr.iter().map(|&p| p as u32).collect();
-        self.col_idx = l.rowval.iter().map(|&i| i as u32).collect();
-        self.col_val = vec![0.0; nnz];
-        let mut next = vec![0u32; n + 1];
-        for &i in &l.rowval {
-            next[i + 1] += 1;
-        }
-        for i in 0..n {
-            next[i + 1] += next[i];
-        }
-        self.row_ptr = next.clone();
-        self.row_idx = vec![0; nnz];
-        self.row_val = vec![0.0; nnz];
-        self.to_row = vec![0; nnz];
+        self.col_ptr = l.colptr.clone();
+        self.col_idx = l.rowval.clone();
+        // Row i of L (forward) and column i (backward), each as (unknown read, entry),
+        // in the order of the factor's own layout, as the index-order loops read them.
+        let mut rows: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n];
+        let mut cols: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n];
         for j in 0..n {
             for k in l.colptr[j]..l.colptr[j + 1] {
                 let i = l.rowval[k];
-                let at = next[i];
-                next[i] += 1;
-                self.row_idx[at as usize] = j as u32;
-                self.to_row[k] = at;
+                rows[i].push((j as u32, k as u32));
+                cols[j].push((i as u32, k as u32));
             }
         }
+        self.to_fwd = vec![0; nnz];
+        self.to_bwd = vec![0; nnz];
+        self.fwd = Schedule::build(&level_order(&rows, 0..n), &rows, &mut self.to_fwd);
+        self.bwd = Schedule::build(&level_order(&cols, (0..n).rev()), &cols, &mut self.to_bwd);
         self.dinv = vec![0.0; n];
         self.work = vec![0.0; n];
     }
@@ -128,16 +167,24 @@ impl LdlSolve {
             *wi = r[p as usize] * s;
         }
         // (L + I) y = b by rows: y_i = b_i − Σ_{j<i} L_ij y_j.
-        for i in 0..n {
-            let (a, b) = (self.row_ptr[i] as usize, self.row_ptr[i + 1] as usize);
-            let s = dot(&self.row_idx[a..b], &self.row_val[a..b], w);
-            w[i] -= s;
+        let f = &self.fwd;
+        for (k, &i) in f.at.iter().enumerate() {
+            let (a, b) = (f.ptr[k] as usize, f.ptr[k + 1] as usize);
+            let s = dot(&f.idx[a..b], &f.val[a..b], w);
+            // SAFETY: `at` is a permutation of 0..n (`build_pattern`); `w` has length n.
+            unsafe { *w.get_unchecked_mut(i as usize) -= s };
         }
         // D (L + I)ᵀ x = y from the last unknown: x_i = y_i / d_i − Σ_{j>i} L_ji x_j.
-        for i in (0..n).rev() {
-            let (a, b) = (self.col_ptr[i] as usize, self.col_ptr[i + 1] as usize);
-            let s = dot(&self.col_idx[a..b], &self.col_val[a..b], w);
-            w[i] = w[i] * self.dinv[i] - s;
+        let g = &self.bwd;
+        for (k, &i) in g.at.iter().enumerate() {
+            let (a, b) = (g.ptr[k] as usize, g.ptr[k + 1] as usize);
+            let s = dot(&g.idx[a..b], &g.val[a..b], w);
+            let i = i as usize;
+            // SAFETY: as above.
+            unsafe {
+                let wi = w.get_unchecked_mut(i);
+                *wi = *wi * *self.dinv.get_unchecked(i) - s;
+            }
         }
         for ((wi, &p), &s) in w.iter().zip(&self.perm).zip(&self.scale) {
             r[p as usize] = wi * s;
