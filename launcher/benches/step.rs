@@ -130,7 +130,7 @@ fn mpc_step(c: &mut Criterion) {
 fn qp_replay(c: &mut Criterion) {
     const STEPS: u32 = 11;
     let s = scenario("satellites.toml");
-    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, STEPS).unwrap();
+    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, 0, STEPS).unwrap();
     let mut g = c.benchmark_group("qp_replay");
     g.sample_size(10).measurement_time(Duration::from_secs(15));
     for (a, name) in [(0, "end_agent_1"), (2, "middle_agent_3")] {

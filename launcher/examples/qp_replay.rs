@@ -4,16 +4,17 @@
 //! machines cannot time reliably.
 //!
 //! `cargo run --release -p dyncoop-launcher --example qp_replay -- record scenarios/satellites.toml 6 1 /tmp/qps.bin`
-//! then `target/release/examples/qp_replay replay /tmp/qps.bin`.
+//! then `target/release/examples/qp_replay replay /tmp/qps.bin`. A fifth argument `FROM`
+//! records steps `FROM..STEPS` only (the run still starts at step 0).
 
 use dyncoop_agent::active_set::ActiveSetWithFallback;
 use dyncoop_agent::qp::RecordedSetup;
 use dyncoop_protocol::Scenario;
 use std::time::Instant;
 
-fn record(scenario: &str, steps: u32, agent: usize, out: &str) -> anyhow::Result<()> {
+fn record(scenario: &str, from: u32, steps: u32, agent: usize, out: &str) -> anyhow::Result<()> {
     let s = Scenario::load(std::path::Path::new(scenario))?;
-    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, steps)?;
+    let logs = dyncoop_launcher::bench::record_satellite_qps(&s, from, steps)?;
     let Some(log) = agent.checked_sub(1).and_then(|a| logs.get(a)) else {
         anyhow::bail!("agent {agent}: the scenario has agents 1..={}", logs.len());
     };
@@ -26,13 +27,15 @@ fn record(scenario: &str, steps: u32, agent: usize, out: &str) -> anyhow::Result
 fn replay(file: &str) -> anyhow::Result<()> {
     let (log, _): (Vec<RecordedSetup>, usize) =
         bincode::serde::decode_from_slice(&std::fs::read(file)?, bincode::config::standard())?;
-    // Step 0 starts cold and costs as much as many later steps; it is replayed first, so
-    // that the backend's state is the run's, and the rest is measured (and is what
-    // `callgrind --toggle-collect='*replay_steps*'` counts).
+    // The first recorded step starts cold and costs as much as many later steps; it is
+    // replayed first, so that the backend's state is the run's, and the rest is measured
+    // (and is what `callgrind --toggle-collect='*replay_steps*'` counts). Every step after
+    // the run's first opens with a working set, so the next one marks the second step.
     let start = log
         .iter()
+        .skip(1)
         .position(|r| r.active_set.is_some())
-        .unwrap_or(log.len());
+        .map_or(log.len(), |p| p + 1);
     let mut qp = ActiveSetWithFallback::new();
     for rec in &log[..start] {
         rec.replay(&mut qp, |_| {});
@@ -40,7 +43,7 @@ fn replay(file: &str) -> anyhow::Result<()> {
     let t = Instant::now();
     let (solves, failed) = replay_steps(&log[start..], &mut qp);
     println!(
-        "{} setups, {solves} solves ({failed} unusable) after step 0 in {:.3} s",
+        "{} setups, {solves} solves ({failed} unusable) after the first step in {:.3} s",
         log.len() - start,
         t.elapsed().as_secs_f64()
     );
@@ -62,10 +65,13 @@ fn replay_steps(log: &[RecordedSetup], qp: &mut ActiveSetWithFallback) -> (usize
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     match args.get(1).map(String::as_str) {
-        Some("record") if args.len() == 6 => {
-            record(&args[2], args[3].parse()?, args[4].parse()?, &args[5])
+        Some("record") if args.len() == 6 || args.len() == 7 => {
+            let from = args.get(6).map_or(Ok(0), |f| f.parse())?;
+            record(&args[2], from, args[3].parse()?, args[4].parse()?, &args[5])
         }
         Some("replay") if args.len() == 3 => replay(&args[2]),
-        _ => anyhow::bail!("usage: qp_replay record SCENARIO STEPS AGENT FILE | replay FILE"),
+        _ => {
+            anyhow::bail!("usage: qp_replay record SCENARIO STEPS AGENT FILE [FROM] | replay FILE")
+        }
     }
 }

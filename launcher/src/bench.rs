@@ -236,12 +236,14 @@ fn dev_shm_bytes() -> u64 {
         .unwrap_or(0)
 }
 
-/// Every agent's QP calls over the first `steps` closed-loop steps of satellite scenario
-/// `s` (the plant in the loop, as `launcher run --in-process`), recorded through the
-/// default backend ([`dyncoop_agent::qp::Recording`]), in the scenario's agent order. The
-/// `qp_replay` benchmark and example replay them.
+/// Every agent's QP calls over closed-loop steps `from..steps` of satellite scenario `s`
+/// (the plant in the loop, as `launcher run --in-process`, from step 0), recorded through
+/// the default backend ([`dyncoop_agent::qp::Recording`]), in the scenario's agent order.
+/// The `qp_replay` benchmark and example replay them. Only the recorded steps are kept, so
+/// a late phase of a long run fits in memory.
 pub fn record_satellite_qps(
     s: &Scenario,
+    from: u32,
     steps: u32,
 ) -> anyhow::Result<Vec<Vec<dyncoop_agent::qp::RecordedSetup>>> {
     use dyncoop_agent::active_set::ActiveSetWithFallback;
@@ -266,6 +268,11 @@ pub fn record_satellite_qps(
     let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, s, &dir)?;
     let scaling = setup.model.scaling;
     for t in 0..steps {
+        if t <= from {
+            for l in &logs {
+                l.lock().expect("recording lock").clear();
+            }
+        }
         let states = plant.states().clone();
         let x0: Vec<SVector<f64, 4>> = team
             .ids()
