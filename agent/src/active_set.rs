@@ -103,6 +103,10 @@ const TOL_STAT_DONE: f64 = 1e-14;
 const TOL_EQ_DONE: f64 = 1e-15;
 /// Below this relative residual a slow outer iteration means round-off, not a small `μ`.
 const TOL_EQ_FLOOR: f64 = 1e-13;
+/// A same-set residual within this factor of the floor its setup stalled at is at the floor.
+const FLOOR_SLACK: f64 = 2.0;
+/// The floor remembered is at most this factor above the targets.
+const FLOOR_CAP: f64 = 10.0;
 /// Multiplier updates at most; a solve still certified there is returned.
 const MAX_OUTER: u32 = 60;
 
@@ -235,6 +239,10 @@ struct Core {
     /// working set or the data clears it).
     carry: bool,
     carry_q: Vec<f64>,
+    /// Relative stationarity and equality residuals at which the last same-set solve of
+    /// this setup stalled above the targets (zero if none did): see
+    /// [`Core::same_set_solve`].
+    floor: (f64, f64),
 }
 
 /// The largest entries of a KKT residual ([`Core::exact_residual`]) and the sizes of
@@ -322,6 +330,7 @@ impl Core {
         let n = lb.len();
         let m = b.len();
         self.carry = false;
+        self.floor = (0.0, 0.0);
         // The pattern is the same from setup to setup (it changes when the Lagrangian
         // Hessian first gets constraint curvature, and where presolve eliminates other
         // rows): then only the values are copied. The pattern work was half a setup.
@@ -1100,10 +1109,22 @@ impl Core {
             if !rel.is_finite() {
                 break;
             }
-            // At the target, or at the round-off floor (a correction gained < 10×).
-            let at_target = stat <= TOL_STAT_DONE && eq <= TOL_EQ_DONE;
+            // At the target, or at the round-off floor (a correction gained < 10×). Within
+            // one setup the floor hardly moves: once a solve has stalled at it, a residual
+            // within twice that is taken at once instead of paying one more correction to
+            // find the same floor (in the five satellites' middle phase every same-set
+            // solve stalled there, at twice the back-substitutions).
+            let at_target = stat <= TOL_STAT_DONE.max(FLOOR_SLACK * self.floor.0)
+                && eq <= TOL_EQ_DONE.max(FLOOR_SLACK * self.floor.1);
             if at_target || rel > MIN_PROGRESS * last {
                 done = stat <= TOL_KKT && eq <= TOL_EQ_FLOOR;
+                if done && !at_target {
+                    // Capped: a floor far above the targets is this QP's, not the setup's.
+                    self.floor = (
+                        stat.min(FLOOR_CAP * TOL_STAT_DONE),
+                        eq.min(FLOOR_CAP * TOL_EQ_DONE),
+                    );
+                }
                 break;
             }
             last = rel;
