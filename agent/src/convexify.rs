@@ -202,6 +202,14 @@ impl ShiftedInertia {
         for (v, b) in self.shifted.iter_mut().zip(&self.base) {
             *v = b + sigma;
         }
+        // A positive definite matrix has a positive diagonal. The factorization agrees:
+        // a pivot is its diagonal entry minus non-negative terms while the pivots before
+        // it are positive, and rounding keeps that order, so the answer is the same
+        // without the factorization. (With the equality multipliers' curvature, the
+        // satellites' Hessians mostly fail the "curvature below −1" test this way.)
+        if self.shifted.iter().any(|&v| v <= 0.0 || v.is_nan()) {
+            return false;
+        }
         f.update_values(&self.diag, &self.shifted);
         let n = self.diag.len();
         match f.refactor() {
