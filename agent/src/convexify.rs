@@ -145,8 +145,6 @@ struct ShiftedInertia {
     /// The diagonal of the last test, `base + σ`.
     shifted: Vec<f64>,
     all: Vec<usize>,
-    /// Whether a pattern has been ordered yet.
-    built: bool,
 }
 
 impl ShiftedInertia {
@@ -170,10 +168,8 @@ impl ShiftedInertia {
             let e = t.v.len() - n + k;
             t.i[e] == k && t.j[e] == k && t.v[e] == 0.0
         }));
-        let new_pattern = self.csc.pattern_changed(t);
-        let nnz = self.csc.structure().1.len();
-        if new_pattern || !self.built {
-            self.built = true;
+        if self.csc.pattern_changed(t) {
+            let nnz = self.csc.structure().1.len();
             let m: CscMatrix<f64> = self.csc.to_csc(t);
             // Upper triangle with sorted rows: a column's diagonal entry is its last.
             self.diag = (0..n).map(|k| m.colptr[k + 1] - 1).collect();
@@ -188,7 +184,8 @@ impl ShiftedInertia {
             self.shifted = vec![0.0; n];
         }
         self.csc.values_into(t, &mut self.values);
-        self.base = self.diag.iter().map(|&p| self.values[p]).collect();
+        self.base.clear();
+        self.base.extend(self.diag.iter().map(|&p| self.values[p]));
         // The off-diagonal values once; each shift then updates the diagonal only.
         if let Some(f) = self.f.as_mut() {
             f.update_values(&self.all, &self.values);

@@ -67,49 +67,10 @@ impl Triplets {
         }
     }
 
-    /// Compressed-column form with duplicates summed (zeros kept).
+    /// Compressed-column form with duplicates summed (zeros kept): each column's entries
+    /// sorted by row, duplicates summed in input order.
     pub fn to_csc(&self) -> CscMatrix<f64> {
-        let mut colptr = vec![0usize; self.cols + 1];
-        for &j in &self.j {
-            colptr[j + 1] += 1;
-        }
-        for c in 0..self.cols {
-            colptr[c + 1] += colptr[c];
-        }
-        let nnz = self.v.len();
-        let mut rowval = vec![0usize; nnz];
-        let mut nzval = vec![0.0; nnz];
-        let mut next = colptr.clone();
-        for k in 0..nnz {
-            let c = self.j[k];
-            let p = next[c];
-            rowval[p] = self.i[k];
-            nzval[p] = self.v[k];
-            next[c] += 1;
-        }
-        // Sort each column by row and merge duplicates.
-        let mut out_colptr = vec![0usize; self.cols + 1];
-        let mut out_row = Vec::with_capacity(nnz);
-        let mut out_val = Vec::with_capacity(nnz);
-        let mut perm: Vec<usize> = Vec::new();
-        for c in 0..self.cols {
-            let (a, b) = (colptr[c], colptr[c + 1]);
-            perm.clear();
-            perm.extend(a..b);
-            perm.sort_by_key(|&p| rowval[p]);
-            let mut last: Option<usize> = None;
-            for &p in &perm {
-                if last == Some(rowval[p]) {
-                    *out_val.last_mut().unwrap() += nzval[p];
-                } else {
-                    out_row.push(rowval[p]);
-                    out_val.push(nzval[p]);
-                    last = Some(rowval[p]);
-                }
-            }
-            out_colptr[c + 1] = out_row.len();
-        }
-        CscMatrix::new(self.rows, self.cols, out_colptr, out_row, out_val)
+        CscCache::default().to_csc(self)
     }
 
     /// `y += A x` where only the upper triangle of a symmetric A is stored.
@@ -142,9 +103,10 @@ pub struct CscCache {
 }
 
 impl CscCache {
-    /// `t` in compressed-column form, equal to `t.to_csc()`.
+    /// `t` in compressed-column form ([`Triplets::to_csc`]).
     pub fn to_csc(&mut self, t: &Triplets) -> CscMatrix<f64> {
-        let mut val = vec![0.0; self.pattern(t)];
+        self.pattern_changed(t);
+        let mut val = vec![0.0; self.rowval.len()];
         self.values_into(t, &mut val);
         CscMatrix::new(
             self.rows,
@@ -155,16 +117,11 @@ impl CscCache {
         )
     }
 
-    /// Make `t`'s pattern the cached one; returns the number of compressed entries and
-    /// whether the pattern was new.
-    pub fn pattern(&mut self, t: &Triplets) -> usize {
-        self.pattern_changed(t);
-        self.rowval.len()
-    }
-
-    /// Like [`CscCache::pattern`]; true when `t`'s pattern differs from the cached one.
+    /// Make `t`'s pattern the cached one; true when it differs from the cached one (always
+    /// on the first call).
     pub fn pattern_changed(&mut self, t: &Triplets) -> bool {
-        if t.rows == self.rows && t.cols == self.cols && t.i == self.i && t.j == self.j {
+        let cached = !self.colptr.is_empty();
+        if cached && t.rows == self.rows && t.cols == self.cols && t.i == self.i && t.j == self.j {
             return false;
         }
         let nnz = t.v.len();
@@ -230,8 +187,8 @@ impl CscCache {
 mod tests {
     use super::*;
 
-    /// The cache gives `to_csc`'s answer bit for bit, across value changes and a pattern
-    /// change.
+    /// A cache reused across value changes and a pattern change gives a fresh
+    /// conversion's answer bit for bit.
     #[test]
     fn csc_cache_equals_to_csc_works() {
         let mut t = Triplets::new(4, 3);
