@@ -5,7 +5,8 @@
 //! Hessian and running `K` ADMM iterations of
 //! `min ½dᵀ(H+ρI)d + (∇f + γ + ρ(w^l − z̄))ᵀd  s.t.  J d = −c,  lo − g ≤ ∇g d ≤ hi − g,
 //! lb ≤ w^l + d ≤ ub` (`g` the inequality rows at `w^l`)
-//! followed by owner-based averaging of shared variables and `γ += ρ(w − z̄)`.
+//! followed by averaging of shared variables over their holders (`AgentSolver::consensus_plan`)
+//! and `γ += ρ(w − z̄)`.
 //! Every variable takes part in the consensus (unshared ones have `z̄ = w`), so the ρ-term
 //! is a proximal term on them, as in the authors' scheme.
 
@@ -529,7 +530,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     report.qp_fallbacks += 1;
                     w_local.copy_from_slice(&candidate);
                 }
-                self.consensus(t, l, k, &lay, &plan, &w_local, &mut zbar, tr, &mut wait)?;
+                self.consensus(t, l, k, &plan, &w_local, &mut zbar, tr, &mut wait)?;
                 let mut residual = 0.0f64;
                 for range in &plan.shared {
                     for i in range.clone() {
@@ -627,156 +628,254 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
 
     /// Where every value of the consensus exchange comes from and goes to, for this
     /// step's layout and holders (they change only between steps).
+    ///
+    /// A shared block's average is formed by every holder that hears all the block's
+    /// other holders directly (`local`), from their values sent in the first round; the
+    /// owner always can. Only a holder that cannot (a holder of `j`'s block that is not a
+    /// neighbour of all of `j`'s other holders) needs the owner's average in a second
+    /// round. An agent that owes no second-round message to anyone (`terminal`, as the
+    /// chain's ends) gets the first-round values and the averages from an owner in one
+    /// message, sent when the owner has averaged. Every holder sums the same values in the
+    /// same order (ascending holder id) as the owner, so the averages are the owner's, bit
+    /// for bit.
     fn consensus_plan(&self, lay: &Layout) -> ConsensusPlan {
+        let me = self.id;
         let neighbours = lay.neighbours();
-        // Where my block `kind` sits in neighbour j's proposal (what j's task copies of me).
-        let offset_in = |j: AgentId, kind: BlockKind| -> Option<usize> {
-            let mut at = 0;
-            for kk in self.coop.copied_blocks(j, self.id) {
-                if kk == kind {
-                    return Some(at);
-                }
-                at += lay.block_len(kk);
-            }
-            None
+        let nbs = |a: AgentId| -> BTreeSet<AgentId> {
+            neighbours_of(a, &self.topology).into_iter().collect()
         };
-        let proposal_len = neighbours
-            .iter()
-            .map(|&j| {
-                let kinds = self.coop.copied_blocks(j, self.id);
-                kinds.iter().map(|&kk| lay.block_len(kk)).sum()
-            })
-            .collect();
-        let mut own = Vec::new();
-        let mut reply_len = 0;
-        for kind in own_kinds(&self.holders, self.id) {
-            let range = lay.own_range(kind);
-            let holders = self.holders.get(&self.id).and_then(|m| m.get(&kind));
-            // In ascending id order, so every run sums identically; without a holder set
-            // (not in the topology) the agent holds the block alone.
-            let sources = holders
+        let holders = |o: AgentId, k: BlockKind| -> BTreeSet<AgentId> {
+            self.holders
+                .get(&o)
+                .and_then(|m| m.get(&k))
+                .cloned()
+                .unwrap_or_else(|| [o].into())
+        };
+        // Whether `a` hears all other holders of (o, k).
+        let local = |a: AgentId, o: AgentId, k: BlockKind| -> bool {
+            let n = nbs(a);
+            holders(o, k).iter().all(|&h| h == a || n.contains(&h))
+        };
+        let terminal = |a: AgentId| -> bool {
+            own_kinds(&self.holders, a)
                 .into_iter()
-                .flatten()
-                .copied()
-                .chain(holders.is_none().then_some(self.id))
+                .all(|k| holders(a, k).iter().all(|&h| h == a || local(h, a, k)))
+        };
+        // Blocks `a` holds: its own shared kinds, then what it copies of each neighbour.
+        let held = |a: AgentId| -> Vec<(AgentId, BlockKind)> {
+            let mut v: Vec<(AgentId, BlockKind)> = own_kinds(&self.holders, a)
+                .into_iter()
+                .map(|k| (a, k))
+                .collect();
+            for j in nbs(a) {
+                v.extend(self.coop.copied_blocks(a, j).into_iter().map(|k| (j, k)));
+            }
+            v
+        };
+        // The first round from `a` to `b`: the blocks both hold that `b` averages itself,
+        // in (owner, kind) order.
+        let first_round = |a: AgentId, b: AgentId| -> Vec<(AgentId, BlockKind)> {
+            let theirs = held(b);
+            let mut v: Vec<(AgentId, BlockKind)> = held(a)
+                .into_iter()
+                .filter(|&(o, k)| theirs.contains(&(o, k)) && local(b, o, k))
+                .collect();
+            v.sort();
+            v
+        };
+        // My own blocks whose average `b` takes from me (it does not hear all holders).
+        let owed = |b: AgentId| -> Vec<BlockKind> {
+            own_kinds(&self.holders, me)
+                .into_iter()
+                .filter(|&k| holders(me, k).contains(&b) && b != me && !local(b, me, k))
+                .collect()
+        };
+        let range_of = |o: AgentId, k: BlockKind| -> std::ops::Range<usize> {
+            if o == me {
+                lay.own_range(k)
+            } else {
+                lay.copy_range(o, k)
+                    .expect("a held block of a neighbour is one of its copies")
+            }
+        };
+        let me_terminal = terminal(me);
+        let mut out = Vec::with_capacity(neighbours.len());
+        let mut inc = Vec::with_capacity(neighbours.len());
+        let mut consensus_to = Vec::new();
+        // Offset of each block in the first-round message from each neighbour.
+        let mut offsets: BTreeMap<(AgentId, AgentId, BlockKind), usize> = BTreeMap::new();
+        for &j in &neighbours {
+            let first: Vec<std::ops::Range<usize>> = first_round(me, j)
+                .into_iter()
+                .map(|(o, k)| range_of(o, k))
+                .collect();
+            let averages: Vec<std::ops::Range<usize>> =
+                owed(j).into_iter().map(|k| lay.own_range(k)).collect();
+            let j_terminal = terminal(j);
+            let merged = j_terminal && !averages.is_empty();
+            if !j_terminal && !averages.is_empty() {
+                consensus_to.push(j);
+            }
+            out.push(Outgoing {
+                to: j,
+                first,
+                averages: if merged { averages } else { Vec::new() },
+            });
+            // What j sends me.
+            let mut at = 0;
+            for (o, k) in first_round(j, me) {
+                offsets.insert((j, o, k), at);
+                at += lay.block_len(k);
+            }
+            let mut pieces = Vec::new();
+            let j_owes: Vec<BlockKind> = own_kinds(&self.holders, j)
+                .into_iter()
+                .filter(|&k| holders(j, k).contains(&me) && !local(me, j, k))
+                .collect();
+            if me_terminal {
+                for &k in &j_owes {
+                    let len = lay.block_len(k);
+                    pieces.push((at, range_of(j, k)));
+                    at += len;
+                }
+            }
+            let merged_in = me_terminal && !j_owes.is_empty();
+            inc.push(Incoming {
+                from: j,
+                len: at,
+                merged: merged_in,
+                pieces,
+            });
+        }
+        // Owners whose consensus reply I await (I am not terminal and do not hear all
+        // holders of a block of theirs): the reply holds all their shared kinds.
+        let mut replies = Vec::new();
+        if !me_terminal {
+            for &j in &neighbours {
+                let mut at = 0;
+                let mut pieces = Vec::new();
+                for kk in own_kinds(&self.holders, j) {
+                    if holders(j, kk).contains(&me) && !local(me, j, kk) {
+                        pieces.push((at, range_of(j, kk)));
+                    }
+                    at += lay.block_len(kk);
+                }
+                if !pieces.is_empty() {
+                    replies.push(Reply {
+                        from: j,
+                        len: at,
+                        pieces,
+                    });
+                }
+            }
+        }
+        // The blocks I average, with their holders' values in ascending holder id (an
+        // agent without a holder set, not in the topology, holds its output alone).
+        let mut averaged = Vec::new();
+        for (o, k) in held(me) {
+            if !local(me, o, k) {
+                continue;
+            }
+            let sources = holders(o, k)
+                .into_iter()
                 .map(|h| {
-                    if h == self.id {
+                    if h == me {
                         Source::Own
                     } else {
-                        let at = neighbours.iter().position(|&j| j == h);
-                        let (Some(from), Some(offset)) = (at, offset_in(h, kind)) else {
-                            unreachable!("a holder of a kind is a neighbour that copies it")
+                        let from = neighbours.iter().position(|&j| j == h);
+                        let offset = offsets.get(&(h, o, k)).copied();
+                        let (Some(from), Some(offset)) = (from, offset) else {
+                            unreachable!("a holder I hear sends me its value of the block")
                         };
-                        Source::Proposal { from, offset }
+                        Source::Neighbour { from, offset }
                     }
                 })
                 .collect();
-            reply_len += range.len();
-            own.push(OwnBlock { range, sources });
+            averaged.push(Averaged {
+                range: range_of(o, k),
+                sources,
+            });
         }
-        // The owner's reply holds all its shared kinds, in order; a copy takes its kinds.
-        let replies = lay
-            .copies
-            .iter()
-            .map(|c| {
-                let mut at = 0;
-                let mut pieces = Vec::new();
-                for kk in own_kinds(&self.holders, c.owner) {
-                    let len = lay.block_len(kk);
-                    if let Some(r) = lay.copy_range(c.owner, kk) {
-                        pieces.push((at, r));
-                    }
-                    at += len;
-                }
-                Reply { len: at, pieces }
-            })
+        let own_ranges: Vec<std::ops::Range<usize>> = own_kinds(&self.holders, me)
+            .into_iter()
+            .map(|k| lay.own_range(k))
             .collect();
-        let shared = own
-            .iter()
-            .map(|b: &OwnBlock| b.range.clone())
-            .chain(copy_ranges(lay))
-            .collect();
+        let shared = own_ranges.iter().cloned().chain(copy_ranges(lay)).collect();
         ConsensusPlan {
-            neighbours,
-            proposal_len,
-            own,
-            reply_len,
+            terminal: me_terminal,
+            out,
+            inc,
+            averaged,
+            consensus_to,
+            own_ranges,
             replies,
             shared,
         }
     }
 
-    /// Consensus, owner-based: holders send me their copies of my blocks, I average and
-    /// reply; `zbar` becomes the local solution with every shared block replaced by its
-    /// average.
+    /// The consensus exchange of one ADMM iteration ([`AgentSolver::consensus_plan`]):
+    /// `zbar` becomes the local solution with every shared block replaced by its average.
     #[allow(clippy::too_many_arguments)]
     fn consensus(
         &self,
         t: u32,
         l: usize,
         k: usize,
-        lay: &Layout,
         plan: &ConsensusPlan,
         w_local: &[f64],
         zbar: &mut [f64],
         tr: &mut dyn Transport,
         wait: &mut f64,
     ) -> Result<(), TransportError> {
-        for c in &lay.copies {
-            let msg = Message {
-                header: self.header(t, l, k),
-                payload: Payload::Proposal(Proposal {
-                    to: c.owner,
-                    values: w_local[c.start..c.start + lay.copy_len(c)].to_vec(),
-                }),
-            };
-            tr.send(c.owner, &msg)?;
+        let proposal = |to: AgentId, values: Vec<f64>| Message {
+            header: self.header(t, l, k),
+            payload: Payload::Proposal(Proposal { to, values }),
+        };
+        zbar.copy_from_slice(w_local);
+        // First round, to every neighbour that does not wait for my averages with it.
+        for o in plan.out.iter().filter(|o| o.averages.is_empty()) {
+            if !o.first.is_empty() {
+                let values = o.first.iter().flat_map(|r| &w_local[r.clone()]).copied();
+                tr.send(o.to, &proposal(o.to, values.collect()))?;
+            }
         }
-        let mut proposals = Vec::with_capacity(plan.neighbours.len());
-        for (&j, &want) in plan.neighbours.iter().zip(&plan.proposal_len) {
-            let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
-            let Payload::Proposal(p) = m.payload else {
-                unreachable!("key matched a proposal")
-            };
-            check_len(j, "proposal", p.values.len(), want)?;
-            proposals.push(p.values);
+        let mut received: Vec<Vec<f64>> = vec![Vec::new(); plan.inc.len()];
+        for (got, i) in received.iter_mut().zip(&plan.inc) {
+            if i.len > 0 && !i.merged {
+                *got = self.recv_proposal(i.from, i.len, t, l, k, tr, wait)?;
+            }
         }
-        // One reply for every neighbour (the process transport publishes it once): the
-        // averages of all my shared kinds; each neighbour takes the kinds it copies.
-        let mut values = vec![0.0; plan.reply_len];
-        let mut at = 0;
-        for b in &plan.own {
-            let avg = &mut values[at..at + b.range.len()];
-            for src in &b.sources {
-                let src: &[f64] = match *src {
-                    Source::Own => &w_local[b.range.clone()],
-                    Source::Proposal { from, offset } => {
-                        &proposals[from][offset..offset + b.range.len()]
-                    }
+        if !plan.terminal {
+            average(&plan.averaged, w_local, &received, zbar);
+            for o in plan.out.iter().filter(|o| !o.averages.is_empty()) {
+                let first = o.first.iter().flat_map(|r| &w_local[r.clone()]);
+                let averages = o.averages.iter().flat_map(|r| &zbar[r.clone()]);
+                let values = first.chain(averages).copied().collect();
+                tr.send(o.to, &proposal(o.to, values))?;
+            }
+            if !plan.consensus_to.is_empty() {
+                let values = plan.own_ranges.iter().flat_map(|r| &zbar[r.clone()]);
+                let reply = Message {
+                    header: self.header(t, l, k),
+                    payload: Payload::Consensus(Consensus {
+                        values: values.copied().collect(),
+                    }),
                 };
-                for (a, v) in avg.iter_mut().zip(src) {
-                    *a += v;
+                for &j in &plan.consensus_to {
+                    tr.send(j, &reply)?;
                 }
             }
-            let count = b.sources.len() as f64;
-            avg.iter_mut().for_each(|a| *a /= count);
-            at += b.range.len();
         }
-        zbar.copy_from_slice(w_local);
-        let mut at = 0;
-        for b in &plan.own {
-            zbar[b.range.clone()].copy_from_slice(&values[at..at + b.range.len()]);
-            at += b.range.len();
+        for (got, i) in received.iter_mut().zip(&plan.inc) {
+            if i.merged {
+                *got = self.recv_proposal(i.from, i.len, t, l, k, tr, wait)?;
+                for (at, r) in &i.pieces {
+                    zbar[r.clone()].copy_from_slice(&got[*at..*at + r.len()]);
+                }
+            }
         }
-        let reply = Message {
-            header: self.header(t, l, k),
-            payload: Payload::Consensus(Consensus { values }),
-        };
-        for &j in &plan.neighbours {
-            tr.send(j, &reply)?;
-        }
-        for (c, reply) in lay.copies.iter().zip(&plan.replies) {
-            let j = c.owner;
+        for reply in &plan.replies {
+            let j = reply.from;
             let m = timed(wait, || tr.recv(self.key(j, Kind::Consensus, t, l, k)))?;
             let Payload::Consensus(cv) = m.payload else {
                 unreachable!("key matched a consensus")
@@ -786,46 +885,116 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 zbar[r.clone()].copy_from_slice(&cv.values[*at..*at + r.len()]);
             }
         }
+        if plan.terminal {
+            average(&plan.averaged, w_local, &received, zbar);
+        }
         Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn recv_proposal(
+        &self,
+        j: AgentId,
+        want: usize,
+        t: u32,
+        l: usize,
+        k: usize,
+        tr: &mut dyn Transport,
+        wait: &mut f64,
+    ) -> Result<Vec<f64>, TransportError> {
+        let m = timed(wait, || tr.recv(self.key(j, Kind::Proposal, t, l, k)))?;
+        let Payload::Proposal(p) = m.payload else {
+            unreachable!("key matched a proposal")
+        };
+        check_len(j, "proposal", p.values.len(), want)?;
+        Ok(p.values)
+    }
+}
+
+/// Each block of `blocks` in `zbar` becomes the mean of its holders' values: mine from
+/// `w_local`, the others from the neighbours' first-round messages.
+fn average(blocks: &[Averaged], w_local: &[f64], received: &[Vec<f64>], zbar: &mut [f64]) {
+    for b in blocks {
+        let avg = &mut zbar[b.range.clone()];
+        avg.iter_mut().for_each(|a| *a = 0.0);
+        for src in &b.sources {
+            let src: &[f64] = match *src {
+                Source::Own => &w_local[b.range.clone()],
+                Source::Neighbour { from, offset } => {
+                    &received[from][offset..offset + b.range.len()]
+                }
+            };
+            for (a, v) in avg.iter_mut().zip(src) {
+                *a += v;
+            }
+        }
+        let count = b.sources.len() as f64;
+        avg.iter_mut().for_each(|a| *a /= count);
     }
 }
 
 /// The consensus exchange of one step, worked out once (see [`AgentSolver::step`]).
 struct ConsensusPlan {
-    /// Neighbours, in the layout's order (proposals are received in it).
-    neighbours: Vec<AgentId>,
-    /// Length of each neighbour's proposal.
-    proposal_len: Vec<usize>,
-    /// My shared blocks and the values averaged into each.
-    own: Vec<OwnBlock>,
-    /// Length of my reply (all my shared blocks).
-    reply_len: usize,
-    /// Per copy: its owner's reply.
+    /// I owe no second-round message: averages reach me with the first-round values.
+    terminal: bool,
+    /// Per neighbour, in the layout's order: what I send it.
+    out: Vec<Outgoing>,
+    /// Per neighbour, in the same order: what it sends me in a proposal.
+    inc: Vec<Incoming>,
+    /// The blocks I average myself.
+    averaged: Vec<Averaged>,
+    /// Neighbours that take my averages from a consensus reply.
+    consensus_to: Vec<AgentId>,
+    /// My shared blocks, in order: a consensus reply's layout.
+    own_ranges: Vec<std::ops::Range<usize>>,
+    /// Owners whose consensus reply I await.
     replies: Vec<Reply>,
     /// Every shared entry's range: my blocks, then the copies (the dual update's).
     shared: Vec<std::ops::Range<usize>>,
 }
 
-/// A neighbour's consensus reply as I read it.
-struct Reply {
-    /// Its length (all the owner's shared blocks).
+/// My proposal to one neighbour.
+struct Outgoing {
+    to: AgentId,
+    /// First-round values: ranges of my local solution.
+    first: Vec<std::ops::Range<usize>>,
+    /// My averages it needs, appended to the first round (then it is sent after I
+    /// averaged); empty for a plain first-round proposal.
+    averages: Vec<std::ops::Range<usize>>,
+}
+
+/// A neighbour's proposal to me.
+struct Incoming {
+    from: AgentId,
+    /// Its length; 0: it sends me none.
     len: usize,
-    /// (offset in it, my copy's range) of each block I copy.
+    /// It carries the owner's averages too (I am terminal), at `pieces`.
+    merged: bool,
+    /// (offset in it, my copy's range) of each average it carries.
     pieces: Vec<(usize, std::ops::Range<usize>)>,
 }
 
-/// One of my shared blocks.
-struct OwnBlock {
+/// A neighbour's consensus reply as I read it.
+struct Reply {
+    from: AgentId,
+    /// Its length (all the owner's shared blocks).
+    len: usize,
+    /// (offset in it, my copy's range) of each block I take from it.
+    pieces: Vec<(usize, std::ops::Range<usize>)>,
+}
+
+/// A block I average.
+struct Averaged {
     range: std::ops::Range<usize>,
     /// Its holders' values, in ascending holder id.
     sources: Vec<Source>,
 }
 
-/// Where a holder's value of one of my blocks is.
+/// Where a holder's value of a block is.
 enum Source {
     Own,
-    /// In the proposal of neighbour number `from`, at `offset`.
-    Proposal {
+    /// In the first-round message of neighbour number `from`, at `offset`.
+    Neighbour {
         from: usize,
         offset: usize,
     },

@@ -133,6 +133,33 @@ fn admm_matches_centralized_small_problem_works() {
     );
 }
 
+/// A triangle with a pendant (edges 1–2, 1–3, 2–3, 3–4): agents 1 and 2 hear all holders
+/// of each other's outputs (and exchange their copies of them), but not agent 4, which
+/// holds 3's; so 3 owes its average to 1, 2 and 4 and sends it inside its proposals, and
+/// every other block is averaged by each of its holders. The result matches the
+/// centralized solve as the chain does.
+#[test]
+fn triangle_with_pendant_matches_centralized_works() {
+    let mut s = scenario(4, 10, 2, 300);
+    s.edges = vec![[1, 2], [1, 3], [2, 3], [3, 4]];
+    s.validate("test").unwrap();
+    let o = compare(&s);
+    eprintln!(
+        "triangle with pendant: rel err {:e}, residual {:e} -> {:e}",
+        o.rel_err, o.residual_first, o.residual_last
+    );
+    assert_eq!(o.fallbacks, 0);
+    assert!(
+        o.residual_last < 1e-3 * o.residual_first,
+        "consensus residual did not decrease enough"
+    );
+    assert!(
+        o.rel_err < 1e-6,
+        "decentralized vs centralized: {:e}",
+        o.rel_err
+    );
+}
+
 /// The paper's five satellites at t = 0 with the paper's sampling time and N = T = 47,
 /// one outer iteration, K = 200: every variable within 1e-6 of the centralized solve
 /// (relative to the largest entry, an angle of ~8 rad), the consensus residual down by

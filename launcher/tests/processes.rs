@@ -281,13 +281,23 @@ fn traffic_table_lists_graph_edges_works() {
             .lines()
             .any(|l| l.split_whitespace().take(3).eq([a, b, k]))
     };
+    // The chain 1-2-3-4-5: agent 3's copy of 2's output has a holder it does not hear
+    // (agent 1), so 2 replies to 3 with its averages; the end agent 1 hears every holder
+    // of what it holds and owes no reply, so 2's averages reach it inside 2's proposal
+    // (it still receives 2's replies to 3: a service's subscribers get all it publishes).
     assert!(
-        edge("agent-1", "agent-2", "Proposal") && edge("agent-2", "agent-1", "Consensus"),
+        edge("agent-1", "agent-2", "Proposal")
+            && edge("agent-2", "agent-1", "Proposal")
+            && edge("agent-2", "agent-3", "Consensus")
+            && edge("agent-3", "agent-2", "Consensus"),
         "{table}"
     );
+    assert!(!edge("agent-1", "agent-2", "Consensus"), "{table}");
     assert!(edge("plant", "agent-3", "Measurement"), "{table}");
     // Only graph neighbours talk on the data plane.
-    assert!(!edge("agent-1", "agent-3", "Consensus"), "{table}");
+    for kind in ["Proposal", "Consensus", "Plan"] {
+        assert!(!edge("agent-1", "agent-3", kind), "{table}");
+    }
 }
 
 #[test]
