@@ -172,6 +172,47 @@ fn narrow_path_short_in_process_works() {
     }
 }
 
+/// The paper's narrow path to just past the agents' meeting: they step aside to opposite
+/// sides of the axis instead of staying on it (where the symmetric problem would keep an
+/// exact solver, and they could never pass; `docs/scenario.md`, symmetry). In the full run
+/// they are 0.30 m apart in y from step 27 on until they pass at step 116.
+#[test]
+fn narrow_path_agents_step_aside_when_they_meet_works() {
+    let s = scenario("narrow_path.toml");
+    let dir = tempdir("narrow_path_meet");
+    let (summary, _) = run_in_process(
+        &s,
+        &RunOptions {
+            steps: Some(30),
+            out: Some(dir.clone()),
+            progress: false,
+            record: false,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(summary.steps_done, 30);
+    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    let last = &rows[rows.len() - 2..];
+    assert_eq!((last[0][0], last[0][1], last[1][1]), (29.0, 1.0, 2.0));
+    // Agent 1 (started 1 µm above the axis) above, agent 2 below, both well off it.
+    assert!(
+        last[0][3] > 0.1 && last[1][3] < -0.1,
+        "the agents did not step aside: y = {} and {}",
+        last[0][3],
+        last[1][3]
+    );
+    for pair in rows.chunks(2) {
+        let d = (pair[0][2] - pair[1][2]).hypot(pair[0][3] - pair[1][3]);
+        assert!(d >= 0.5 - 1e-6, "agents {d} m apart at step {}", pair[0][0]);
+    }
+}
+
 /// The quadrotors' short variant, with its task switch: closed-loop positions 0.4 m apart
 /// (the collision rows hold on the predictions, so on the plant, which is the same model),
 /// inputs within bounds, the switch recorded, and every figure drawn.
