@@ -113,24 +113,30 @@ fn compare_with(s: &Scenario, setup: Setup<Satellite, 4, 2>) -> Outcome {
     }
 }
 
-/// Three satellites, N = T = 10: the small test problem.
-#[test]
-fn admm_matches_centralized_small_problem_works() {
-    let o = compare(&scenario(3, 10, 2, 300));
+/// The small problems' bounds: no fallback, the consensus residual down by three orders
+/// of magnitude, every variable within 1e-6 of the centralized solve.
+fn check_small(s: &Scenario, label: &str) {
+    let o = compare(s);
     eprintln!(
-        "small: rel err {:e}, residual {:e} -> {:e}, fallbacks {}",
+        "{label}: rel err {:e}, residual {:e} -> {:e}, fallbacks {}",
         o.rel_err, o.residual_first, o.residual_last, o.fallbacks
     );
     assert_eq!(o.fallbacks, 0);
     assert!(
         o.residual_last < 1e-3 * o.residual_first,
-        "consensus residual did not decrease enough"
+        "{label}: consensus residual did not decrease enough"
     );
     assert!(
         o.rel_err < 1e-6,
-        "decentralized vs centralized: {:e}",
+        "{label}: decentralized vs centralized: {:e}",
         o.rel_err
     );
+}
+
+/// Three satellites, N = T = 10: the small test problem.
+#[test]
+fn admm_matches_centralized_small_problem_works() {
+    check_small(&scenario(3, 10, 2, 300), "small");
 }
 
 /// A triangle with a pendant (edges 1–2, 1–3, 2–3, 3–4): agents 1 and 2 hear all holders
@@ -143,21 +149,7 @@ fn triangle_with_pendant_matches_centralized_works() {
     let mut s = scenario(4, 10, 2, 300);
     s.edges = vec![[1, 2], [1, 3], [2, 3], [3, 4]];
     s.validate("test").unwrap();
-    let o = compare(&s);
-    eprintln!(
-        "triangle with pendant: rel err {:e}, residual {:e} -> {:e}",
-        o.rel_err, o.residual_first, o.residual_last
-    );
-    assert_eq!(o.fallbacks, 0);
-    assert!(
-        o.residual_last < 1e-3 * o.residual_first,
-        "consensus residual did not decrease enough"
-    );
-    assert!(
-        o.rel_err < 1e-6,
-        "decentralized vs centralized: {:e}",
-        o.rel_err
-    );
+    check_small(&s, "triangle with pendant");
 }
 
 /// The paper's five satellites at t = 0 with the paper's sampling time and N = T = 47,

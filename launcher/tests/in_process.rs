@@ -1,8 +1,9 @@
 //! The in-process closed loop on the short satellite scenario: files, bounds, cost.
 
+use dyncoop_launcher::summary::Summary;
 use dyncoop_launcher::{run_in_process, RunOptions};
 use dyncoop_protocol::Scenario;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn scenario(name: &str) -> Scenario {
     Scenario::load(
@@ -13,27 +14,29 @@ fn scenario(name: &str) -> Scenario {
     .unwrap()
 }
 
-fn rows(dir: &Path) -> Vec<Vec<f64>> {
+/// `trajectories.csv` of run folder `dir`, whose header must be `header`, as numbers.
+fn rows(dir: &Path, header: &str) -> Vec<Vec<f64>> {
     let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
     let mut lines = text.lines();
-    assert_eq!(
-        lines.next().unwrap(),
-        "step,agent,r,theta,v_r,omega,F_r,F_theta"
-    );
+    assert_eq!(lines.next().unwrap(), header);
     lines
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
         .collect()
 }
 
-/// Checks shared by the short and the full run: a row per agent per step, thrust within
-/// ±0.237 N (to 1e-9 N: the QP's bound tolerance in internal units is ~1e-16 MN), and the
-/// cooperation cost falling over the run.
-fn check_run(s: &Scenario, steps: u32) {
-    let dir = tempdir(&s.name);
+const SATELLITE_COLUMNS: &str = "step,agent,r,theta,v_r,omega,F_r,F_theta";
+const DOUBLE_INTEGRATOR_COLUMNS: &str = "step,agent,p_x,p_y,v_x,v_y,a_x,a_y";
+const QUADROTOR_COLUMNS: &str =
+    "step,agent,z_1,z_2,z_3,theta,phi,v_1,v_2,v_3,omega_theta,omega_phi,u_theta,u_phi,u_thrust";
+
+/// Run `s` in-process, quietly, for `steps` (all without), into a fresh folder named
+/// after `tag`.
+fn run(s: &Scenario, steps: Option<u32>, tag: &str) -> (Summary, PathBuf) {
+    let dir = tempdir(tag);
     let (summary, _) = run_in_process(
         s,
         &RunOptions {
-            steps: Some(steps),
+            steps,
             out: Some(dir.clone()),
             progress: false,
             record: false,
@@ -41,8 +44,16 @@ fn check_run(s: &Scenario, steps: u32) {
         },
     )
     .unwrap();
+    (summary, dir)
+}
+
+/// Checks shared by the short and the full run: a row per agent per step, thrust within
+/// ±0.237 N (to 1e-9 N: the QP's bound tolerance in internal units is ~1e-16 MN), and the
+/// cooperation cost falling over the run.
+fn check_run(s: &Scenario, steps: u32) {
+    let (summary, dir) = run(s, Some(steps), &s.name);
     assert_eq!(summary.steps_done, steps);
-    let rows = rows(&dir);
+    let rows = rows(&dir, SATELLITE_COLUMNS);
     assert_eq!(rows.len(), steps as usize * s.agents.len());
     for r in &rows {
         assert!(
@@ -122,26 +133,10 @@ fn satellites_20_steps_in_process_works() {
 #[test]
 fn narrow_path_short_in_process_works() {
     let s = scenario("narrow_path_short.toml");
-    let dir = tempdir(&s.name);
-    let (summary, _) = run_in_process(
-        &s,
-        &RunOptions {
-            steps: None,
-            out: Some(dir.clone()),
-            progress: false,
-            record: false,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let (summary, dir) = run(&s, None, &s.name);
     assert_eq!(summary.steps_done, s.steps);
     assert_eq!(summary.qp_fallbacks, 0);
-    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
-    let mut lines = text.lines();
-    assert_eq!(lines.next().unwrap(), "step,agent,p_x,p_y,v_x,v_y,a_x,a_y");
-    let rows: Vec<Vec<f64>> = lines
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
+    let rows = rows(&dir, DOUBLE_INTEGRATOR_COLUMNS);
     assert_eq!(rows.len(), 2 * s.steps as usize);
     let mut min_dist = f64::INFINITY;
     for pair in rows.chunks(2) {
@@ -179,25 +174,9 @@ fn narrow_path_short_in_process_works() {
 #[test]
 fn narrow_path_agents_step_aside_when_they_meet_works() {
     let s = scenario("narrow_path.toml");
-    let dir = tempdir("narrow_path_meet");
-    let (summary, _) = run_in_process(
-        &s,
-        &RunOptions {
-            steps: Some(30),
-            out: Some(dir.clone()),
-            progress: false,
-            record: false,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let (summary, dir) = run(&s, Some(30), "narrow_path_meet");
     assert_eq!(summary.steps_done, 30);
-    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
+    let rows = rows(&dir, DOUBLE_INTEGRATOR_COLUMNS);
     let last = &rows[rows.len() - 2..];
     assert_eq!((last[0][0], last[0][1], last[1][1]), (29.0, 1.0, 2.0));
     // Agent 1 (started 1 µm above the axis) above, agent 2 below, both well off it.
@@ -219,29 +198,13 @@ fn narrow_path_agents_step_aside_when_they_meet_works() {
 #[test]
 fn quadrotors_short_in_process_works() {
     let s = scenario("quadrotors_short.toml");
-    let dir = tempdir(&s.name);
-    let (summary, _) = run_in_process(
-        &s,
-        &RunOptions {
-            steps: None,
-            out: Some(dir.clone()),
-            progress: false,
-            record: false,
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let (summary, dir) = run(&s, None, &s.name);
     assert_eq!(summary.steps_done, s.steps);
     assert_eq!(summary.qp_fallbacks, 0);
     assert_eq!(summary.events.len(), 1);
     assert_eq!(summary.events[0].kind, "switch_task");
     assert_eq!((summary.events[0].step, summary.events[0].epoch), (4, 1));
-    let text = std::fs::read_to_string(dir.join("trajectories.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
+    let rows = rows(&dir, QUADROTOR_COLUMNS);
     assert_eq!(rows.len(), 4 * s.steps as usize);
     let mut min_dist = f64::INFINITY;
     for step in rows.chunks(4) {
@@ -292,18 +255,7 @@ fn quadrotors_short_in_process_works() {
 fn short_scenarios_match_their_golden_trajectories_works() {
     for name in ["satellites_short", "narrow_path_short", "quadrotors_short"] {
         let s = scenario(&format!("{name}.toml"));
-        let dir = tempdir(&format!("golden-{name}"));
-        run_in_process(
-            &s,
-            &RunOptions {
-                steps: Some(5),
-                out: Some(dir.clone()),
-                progress: false,
-                record: false,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let (_, dir) = run(&s, Some(5), &format!("golden-{name}"));
         let got = std::fs::read(dir.join("trajectories.csv")).unwrap();
         let want = std::fs::read(
             Path::new(env!("CARGO_MANIFEST_DIR"))
