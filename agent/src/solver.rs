@@ -683,11 +683,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             v.sort();
             v
         };
-        // My own blocks whose average `b` takes from me (it does not hear all holders).
-        let owed = |b: AgentId| -> Vec<BlockKind> {
-            own_kinds(&self.holders, me)
+        // The kinds of `o`'s own blocks whose average holder `h` takes from `o` (it does not
+        // hear all their holders), in `o`'s order.
+        let owes = |o: AgentId, h: AgentId| -> Vec<BlockKind> {
+            own_kinds(&self.holders, o)
                 .into_iter()
-                .filter(|&k| holders(me, k).contains(&b) && b != me && !local(b, me, k))
+                .filter(|&k| h != o && holders(o, k).contains(&h) && !local(h, o, k))
                 .collect()
         };
         let range_of = |o: AgentId, k: BlockKind| -> std::ops::Range<usize> {
@@ -702,72 +703,61 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         let mut out = Vec::with_capacity(neighbours.len());
         let mut inc = Vec::with_capacity(neighbours.len());
         let mut consensus_to = Vec::new();
+        let mut replies = Vec::new();
         // Offset of each block in the first-round message from each neighbour.
         let mut offsets: BTreeMap<(AgentId, AgentId, BlockKind), usize> = BTreeMap::new();
         for &j in &neighbours {
-            let first: Vec<std::ops::Range<usize>> = first_round(me, j)
+            // What I send j: its first round, and my averages it takes from me, appended
+            // when j owes nothing (else in my consensus reply).
+            let first = first_round(me, j)
                 .into_iter()
                 .map(|(o, k)| range_of(o, k))
                 .collect();
-            let averages: Vec<std::ops::Range<usize>> =
-                owed(j).into_iter().map(|k| lay.own_range(k)).collect();
-            let j_terminal = terminal(j);
-            let merged = j_terminal && !averages.is_empty();
-            if !j_terminal && !averages.is_empty() {
+            let mut averages: Vec<std::ops::Range<usize>> =
+                owes(me, j).into_iter().map(|k| lay.own_range(k)).collect();
+            if !averages.is_empty() && !terminal(j) {
                 consensus_to.push(j);
+                averages.clear();
             }
             out.push(Outgoing {
                 to: j,
                 first,
-                averages: if merged { averages } else { Vec::new() },
+                averages,
             });
-            // What j sends me.
+            // What j sends me: its first round, then (I owe nothing) the averages I take
+            // from it; else those come in its reply, which holds all its shared kinds.
             let mut at = 0;
             for (o, k) in first_round(j, me) {
                 offsets.insert((j, o, k), at);
                 at += lay.block_len(k);
             }
+            let taken = owes(j, me);
             let mut pieces = Vec::new();
-            let j_owes: Vec<BlockKind> = own_kinds(&self.holders, j)
-                .into_iter()
-                .filter(|&k| holders(j, k).contains(&me) && !local(me, j, k))
-                .collect();
             if me_terminal {
-                for &k in &j_owes {
-                    let len = lay.block_len(k);
+                for &k in &taken {
                     pieces.push((at, range_of(j, k)));
-                    at += len;
+                    at += lay.block_len(k);
                 }
+            } else if !taken.is_empty() {
+                let mut reply_at = 0;
+                let mut reply = Vec::new();
+                for k in own_kinds(&self.holders, j) {
+                    if taken.contains(&k) {
+                        reply.push((reply_at, range_of(j, k)));
+                    }
+                    reply_at += lay.block_len(k);
+                }
+                replies.push(Reply {
+                    from: j,
+                    len: reply_at,
+                    pieces: reply,
+                });
             }
-            let merged_in = me_terminal && !j_owes.is_empty();
             inc.push(Incoming {
                 from: j,
                 len: at,
-                merged: merged_in,
                 pieces,
             });
-        }
-        // Owners whose consensus reply I await (I am not terminal and do not hear all
-        // holders of a block of theirs): the reply holds all their shared kinds.
-        let mut replies = Vec::new();
-        if !me_terminal {
-            for &j in &neighbours {
-                let mut at = 0;
-                let mut pieces = Vec::new();
-                for kk in own_kinds(&self.holders, j) {
-                    if holders(j, kk).contains(&me) && !local(me, j, kk) {
-                        pieces.push((at, range_of(j, kk)));
-                    }
-                    at += lay.block_len(kk);
-                }
-                if !pieces.is_empty() {
-                    replies.push(Reply {
-                        from: j,
-                        len: at,
-                        pieces,
-                    });
-                }
-            }
         }
         // The blocks I average, with their holders' values in ascending holder id (an
         // agent without a holder set, not in the topology, holds its output alone).
@@ -802,7 +792,6 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             .collect();
         let shared = own_ranges.iter().cloned().chain(copy_ranges(lay)).collect();
         ConsensusPlan {
-            terminal: me_terminal,
             out,
             inc,
             averaged,
@@ -841,11 +830,12 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         }
         let mut received: Vec<Vec<f64>> = vec![Vec::new(); plan.inc.len()];
         for (got, i) in received.iter_mut().zip(&plan.inc) {
-            if i.len > 0 && !i.merged {
+            if i.len > 0 && i.pieces.is_empty() {
                 *got = self.recv_proposal(i.from, i.len, t, l, k, tr, wait)?;
             }
         }
-        if !plan.terminal {
+        let terminal = plan.owes_nothing();
+        if !terminal {
             average(&plan.averaged, w_local, &received, zbar);
             for o in plan.out.iter().filter(|o| !o.averages.is_empty()) {
                 let first = o.first.iter().flat_map(|r| &w_local[r.clone()]);
@@ -867,11 +857,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             }
         }
         for (got, i) in received.iter_mut().zip(&plan.inc) {
-            if i.merged {
+            if !i.pieces.is_empty() {
                 *got = self.recv_proposal(i.from, i.len, t, l, k, tr, wait)?;
-                for (at, r) in &i.pieces {
-                    zbar[r.clone()].copy_from_slice(&got[*at..*at + r.len()]);
-                }
+                take_pieces(&i.pieces, got, zbar);
             }
         }
         for reply in &plan.replies {
@@ -881,11 +869,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 unreachable!("key matched a consensus")
             };
             check_len(j, "consensus", cv.values.len(), reply.len)?;
-            for (at, r) in &reply.pieces {
-                zbar[r.clone()].copy_from_slice(&cv.values[*at..*at + r.len()]);
-            }
+            take_pieces(&reply.pieces, &cv.values, zbar);
         }
-        if plan.terminal {
+        if terminal {
             average(&plan.averaged, w_local, &received, zbar);
         }
         Ok(())
@@ -933,10 +919,15 @@ fn average(blocks: &[Averaged], w_local: &[f64], received: &[Vec<f64>], zbar: &m
     }
 }
 
+/// `zbar[r] = values[at..]` for every `(at, r)` of `pieces`.
+fn take_pieces(pieces: &[(usize, std::ops::Range<usize>)], values: &[f64], zbar: &mut [f64]) {
+    for (at, r) in pieces {
+        zbar[r.clone()].copy_from_slice(&values[*at..*at + r.len()]);
+    }
+}
+
 /// The consensus exchange of one step, worked out once (see [`AgentSolver::step`]).
 struct ConsensusPlan {
-    /// I owe no second-round message: averages reach me with the first-round values.
-    terminal: bool,
     /// Per neighbour, in the layout's order: what I send it.
     out: Vec<Outgoing>,
     /// Per neighbour, in the same order: what it sends me in a proposal.
@@ -951,6 +942,14 @@ struct ConsensusPlan {
     replies: Vec<Reply>,
     /// Every shared entry's range: my blocks, then the copies (the dual update's).
     shared: Vec<std::ops::Range<usize>>,
+}
+
+impl ConsensusPlan {
+    /// I owe no second-round message (no neighbour takes an average from me), so averages
+    /// reach me with the first-round values and I average last.
+    fn owes_nothing(&self) -> bool {
+        self.consensus_to.is_empty() && self.out.iter().all(|o| o.averages.is_empty())
+    }
 }
 
 /// My proposal to one neighbour.
@@ -968,9 +967,8 @@ struct Incoming {
     from: AgentId,
     /// Its length; 0: it sends me none.
     len: usize,
-    /// It carries the owner's averages too (I am terminal), at `pieces`.
-    merged: bool,
-    /// (offset in it, my copy's range) of each average it carries.
+    /// (offset in it, my copy's range) of each of its averages it carries (I owe nothing);
+    /// when there are some, it is sent after its owner averaged.
     pieces: Vec<(usize, std::ops::Range<usize>)>,
 }
 
