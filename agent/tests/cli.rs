@@ -24,4 +24,5 @@ fn agent_names_a_missing_scenario_works() {
         err.contains("/nonexistent/scenario.toml"),
         "error should name the file: {err}"
     );
+    let _ = std::fs::remove_file(&log);
 }

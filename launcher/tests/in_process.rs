@@ -3,7 +3,10 @@
 use dyncoop_launcher::summary::Summary;
 use dyncoop_launcher::{run_in_process, RunOptions};
 use dyncoop_protocol::Scenario;
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+mod common;
+use common::RunDir;
 
 fn scenario(name: &str) -> Scenario {
     Scenario::load(
@@ -31,13 +34,13 @@ const QUADROTOR_COLUMNS: &str =
 
 /// Run `s` in-process, quietly, for `steps` (all without), into a fresh folder named
 /// after `tag`.
-fn run(s: &Scenario, steps: Option<u32>, tag: &str) -> (Summary, PathBuf) {
-    let dir = tempdir(tag);
+fn run(s: &Scenario, steps: Option<u32>, tag: &str) -> (Summary, RunDir) {
+    let dir = RunDir::new(&format!("test-{tag}"));
     let (summary, _) = run_in_process(
         s,
         &RunOptions {
             steps,
-            out: Some(dir.clone()),
+            out: Some(dir.to_path_buf()),
             progress: false,
             record: false,
             ..Default::default()
@@ -107,12 +110,6 @@ fn check_figures(dir: &Path, s: &Scenario) {
             "radius.svg has no series for agent {a}"
         );
     }
-}
-
-fn tempdir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("dyncoop-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
 }
 
 #[test]

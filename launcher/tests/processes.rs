@@ -7,6 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
+mod common;
+use common::RunDir;
+
 const WATCHDOG: Duration = Duration::from_secs(300);
 
 fn root() -> PathBuf {
@@ -16,10 +19,8 @@ fn root() -> PathBuf {
 /// `satellites_short.toml` made light for tests: the same constellation, problem and
 /// removal at step 15, with L = 2, K = 10 and a 10 s deadline.
 /// Without `keep_event` the removal is dropped (for runs shorter than 16 steps).
-fn light_scenario(tag: &str, steps: u32, keep_event: bool) -> (PathBuf, PathBuf) {
-    let dir = std::env::temp_dir().join(format!("dyncoop-proc-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+fn light_scenario(tag: &str, steps: u32, keep_event: bool) -> (PathBuf, RunDir) {
+    let dir = RunDir::new(&format!("proc-{tag}"));
     let mut text = std::fs::read_to_string(root().join("scenarios/satellites_short.toml")).unwrap();
     if !keep_event {
         text.truncate(text.find("[[events]]").unwrap());
@@ -115,13 +116,13 @@ fn summary(dir: &Path) -> serde_json::Value {
 }
 
 /// Start the light scenario's run `<dir>/run` and wait until `at` steps are recorded;
-/// returns the scenario's folder, the run folder and the launcher.
-fn start_run(tag: &str, steps: u32, at: usize) -> (PathBuf, PathBuf, Child) {
+/// returns the scenario's folder (with `scenario.toml`), the run folder and the launcher.
+fn start_run(tag: &str, steps: u32, at: usize) -> (RunDir, PathBuf, Child) {
     let (file, dir) = light_scenario(tag, steps, false);
     let out = dir.join("run");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
     wait_for_steps(&out, at, &mut child);
-    (file, out, child)
+    (dir, out, child)
 }
 
 /// Send `signal` (e.g. `-9`, `-STOP`) to one process of the run.
@@ -195,7 +196,7 @@ fn processes_match_in_process_and_removal_takes_effect_works() {
 
 #[test]
 fn sigkill_of_an_agent_is_survived_works() {
-    let (_, out, child) = start_run("kill", 12, 4);
+    let (_dir, out, child) = start_run("kill", 12, 4);
     signal(&out, "agent-3", "-9");
     let status = wait(child, "launcher run with a killed agent");
     assert!(
@@ -217,7 +218,8 @@ fn sigkill_of_an_agent_is_survived_works() {
 
 #[test]
 fn remove_command_on_a_live_run_works() {
-    let (file, out, child) = start_run("remove", 10, 3);
+    let (dir, out, child) = start_run("remove", 10, 3);
+    let file = dir.join("scenario.toml");
     // An agent the run does not have is refused at once, naming it.
     let bad = launcher(&["remove", "--run", out.to_str().unwrap(), "99"])
         .output()
@@ -302,7 +304,7 @@ fn traffic_table_lists_graph_edges_works() {
 
 #[test]
 fn children_of_a_killed_launcher_exit_works() {
-    let (_, out, mut child) = start_run("orphans", 200, 2);
+    let (_dir, out, mut child) = start_run("orphans", 200, 2);
     let pids = pids(&out);
     child.kill().unwrap(); // SIGKILL: no chance to clean up
     child.wait().unwrap();
@@ -327,8 +329,7 @@ fn children_of_a_killed_launcher_exit_works() {
 #[test]
 #[ignore = "long: scenarios/satellites_short.toml in full, both modes"]
 fn satellites_short_file_is_bit_identical_works() {
-    let dir = std::env::temp_dir().join(format!("dyncoop-proc-short-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = RunDir::new("proc-short");
     let file = root().join("scenarios/satellites_short.toml");
     run(&file, &dir.join("mp"), &[]);
     run(&file, &dir.join("ip"), &["--in-process"]);
@@ -343,8 +344,7 @@ fn satellites_short_file_is_bit_identical_works() {
 /// leaves agent 1 to finish alone, with no copies and no coupling rows.
 #[test]
 fn narrow_path_processes_match_in_process_and_survive_a_kill_works() {
-    let dir = std::env::temp_dir().join(format!("dyncoop-proc-np-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = RunDir::new("proc-np");
     let file = root().join("scenarios/narrow_path_short.toml");
     run(&file, &dir.join("mp"), &[]);
     run(&file, &dir.join("ip"), &["--in-process"]);
@@ -378,8 +378,7 @@ fn narrow_path_processes_match_in_process_and_survive_a_kill_works() {
 /// survived in the second phase.
 #[test]
 fn quadrotor_task_switch_in_processes_matches_in_process_works() {
-    let dir = std::env::temp_dir().join(format!("dyncoop-proc-qr-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = RunDir::new("proc-qr");
     let file = root().join("scenarios/quadrotors_short.toml");
     run(&file, &dir.join("mp"), &[]);
     run(&file, &dir.join("ip"), &["--in-process"]);
@@ -640,7 +639,7 @@ fn hostile_messages_are_dropped_works() {
 /// pending and the step under way still needs it: a failure like any other, no hang.
 #[test]
 fn kill_during_a_pending_removal_is_survived_works() {
-    let (_, out, child) = start_run("pending", 12, 4);
+    let (_dir, out, child) = start_run("pending", 12, 4);
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "2"])
         .spawn()
         .unwrap();
@@ -659,7 +658,7 @@ fn kill_during_a_pending_removal_is_survived_works() {
 /// for the step timeout.
 #[test]
 fn a_hung_agent_is_killed_and_survived_works() {
-    let (_, out, child) = start_run("hung", 10, 4);
+    let (_dir, out, child) = start_run("hung", 10, 4);
     signal(&out, "agent-3", "-STOP");
     let status = wait(child, "launcher run with a stopped agent");
     assert!(status.success(), "{}", summary(&out));
@@ -772,7 +771,7 @@ fn start_remote_agent(out: &Path, host: &Path, id: u32) -> Child {
 /// Start a Zenoh run of the light scenario that leaves `remote` (e.g. `"2,4"`) to be
 /// started by hand, and wait for its `remote-agents.txt`. Returns the scenario's folder,
 /// the run folder and the launcher.
-fn start_with_remote(tag: &str, steps: u32, remote: &str) -> (PathBuf, PathBuf, Child) {
+fn start_with_remote(tag: &str, steps: u32, remote: &str) -> (RunDir, PathBuf, Child) {
     let (file, dir) = light_scenario(tag, steps, false);
     let out = dir.join(if remote.contains(',') { "zenoh" } else { "run" });
     let mut launch = run_cmd(&file, &out)
