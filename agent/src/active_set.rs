@@ -1203,9 +1203,11 @@ impl Core {
                 }
                 None => Err(e),
             },
-            // The next solves of this outer iteration mostly keep this working set; each
-            // would pay the border (a dense column per item) on top of the factors.
-            Ok(()) if !self.items.is_empty() => self.refactor(),
+            // The border stays: the next solves of this outer iteration mostly keep this
+            // working set, and paying its dense columns in each of them costs less than a
+            // refactorization (about ten back-substitutions) until it reaches
+            // [`MAX_BORDER`]; refactoring here made the five satellites' middle agents'
+            // QPs about a tenth slower.
             ok => ok,
         }
     }
