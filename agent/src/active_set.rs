@@ -955,15 +955,23 @@ impl Core {
         Ok(())
     }
 
+    /// Bound multipliers `−(Px + q + Aᵀy)` of the fixed variables (zero for free ones).
+    /// `P` is stored in full, so row `k` of `Px` is column `k` against `x`: only the fixed
+    /// rows are formed, with the terms added in the order of a column-by-column `y += Px`
+    /// (ascending index, zeros of `x` skipped), so the result is that product's, bit for bit.
     fn update_mu(&mut self) {
-        let n = self.n;
-        let mut g = self.q.clone();
-        self.p.mul_add(&self.x, &mut g);
-        for k in 0..n {
+        let (p, x) = (&self.p, &self.x);
+        for k in 0..self.n {
             self.mu[k] = if self.st[k] == FREE {
                 0.0
             } else {
-                -(g[k] + self.a.col_dot(k, &self.y))
+                let mut g = self.q[k];
+                for (i, v) in p.col(k) {
+                    if x[i] != 0.0 {
+                        g += v * x[i];
+                    }
+                }
+                -(g + self.a.col_dot(k, &self.y))
             };
         }
     }
