@@ -26,12 +26,6 @@ impl std::ops::Deref for RunDir {
     }
 }
 
-impl AsRef<Path> for RunDir {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
 impl Drop for RunDir {
     fn drop(&mut self) {
         if std::thread::panicking() {
