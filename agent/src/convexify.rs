@@ -8,9 +8,11 @@
 //! agent costs more than its QPs. Both questions are inertia questions, so we answer them
 //! with sparse `LDLᵀ` factorizations (Sylvester's law of inertia): `λ_min ≥ σ` iff `H − σI`
 //! factors with all pivots positive. Only the exact `λ_min` needed for the shift takes a
-//! bisection on `σ`, and for a quadratic objective it is cached because the cost Hessian
-//! does not change between iterations. The outcome equals the eigenvalue rule up to the
-//! bisection tolerance ([`LAMBDA_TOL`]).
+//! search on `σ`: inertia tests bracket it, and inverse iteration with the positive
+//! definite factorizations aims the next test just below a Rayleigh quotient (an upper
+//! bound), so a few factorizations do what ~40 bisection steps did. For a quadratic
+//! objective it is cached because the cost Hessian does not change between iterations.
+//! The outcome equals the eigenvalue rule up to the search tolerance ([`LAMBDA_TOL`]).
 
 use crate::sparse::{CscCache, Triplets};
 use clarabel::algebra::CscMatrix;
@@ -20,7 +22,7 @@ use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
 pub const DROP_CURVATURE_BELOW: f64 = -1.0;
 /// Smallest eigenvalue the convexified Hessian is given.
 pub const MIN_EIGENVALUE: f64 = 1e-8;
-/// Absolute tolerance of the `λ_min` bisection (relative to `max(1, ‖H‖∞)`).
+/// Absolute tolerance of the `λ_min` search (relative to `max(1, ‖H‖∞)`).
 pub const LAMBDA_TOL: f64 = 1e-12;
 
 /// Which Hessian an outer iteration used.
@@ -88,7 +90,15 @@ impl Convexifier {
         } else if self.inertia.is_pd(-MIN_EIGENVALUE) {
             (MIN_EIGENVALUE, false)
         } else {
-            (lambda_min_with(&mut self.inertia, &h, n), false)
+            // The tests above bracket it: above −1 when the curvature test ran, at most
+            // 1e−8.
+            let lo = if allow_drop {
+                DROP_CURVATURE_BELOW
+            } else {
+                f64::NEG_INFINITY
+            };
+            let known = Some((lo, MIN_EIGENVALUE));
+            (lambda_min_with(&mut self.inertia, &h, n, known), false)
         };
         let shift = if lam_min < MIN_EIGENVALUE {
             MIN_EIGENVALUE - lam_min
@@ -130,7 +140,7 @@ pub fn is_pd_shifted(h_upper: &Triplets, sigma: f64) -> bool {
 }
 
 /// Inertia tests of `H + σI` for many `σ`: the ordering and symbolic factorization of the
-/// pattern are made when it changes, and each `σ` only refactors (a bisection needs ~40
+/// pattern are made when it changes, and each `σ` only refactors (a `λ_min` search needs a
 /// of them).
 #[derive(Debug, Default)]
 struct ShiftedInertia {
@@ -145,6 +155,9 @@ struct ShiftedInertia {
     /// The diagonal of the last test, `base + σ`.
     shifted: Vec<f64>,
     all: Vec<usize>,
+    /// The `σ` of the factorization held, when it is of a positive definite `H + σI`
+    /// (only then does [`ShiftedInertia::solve`] apply).
+    pd_at: Option<f64>,
 }
 
 impl ShiftedInertia {
@@ -184,6 +197,7 @@ impl ShiftedInertia {
             self.shifted = vec![0.0; n];
         }
         self.csc.values_into(t, &mut self.values);
+        self.pd_at = None;
         self.base.clear();
         self.base.extend(self.diag.iter().map(|&p| self.values[p]));
         // The off-diagonal values once; each shift then updates the diagonal only.
@@ -209,9 +223,40 @@ impl ShiftedInertia {
         }
         f.update_values(&self.diag, &self.shifted);
         let n = self.diag.len();
-        match f.refactor() {
+        let pd = match f.refactor() {
             Ok(()) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
             Err(_) => false,
+        };
+        self.pd_at = pd.then_some(sigma);
+        pd
+    }
+
+    /// `b ← (H + σI)⁻¹ b` with the factorization of the last test, which must have been
+    /// positive definite.
+    fn solve(&mut self, b: &mut [f64]) {
+        debug_assert!(
+            self.pd_at.is_some(),
+            "no positive definite factorization held"
+        );
+        if let Some(f) = self.f.as_mut() {
+            f.solve(b);
+        }
+    }
+
+    /// `y = H x` from the stored upper triangle.
+    fn mul(&self, x: &[f64], y: &mut [f64]) {
+        let (colptr, rowval) = self.csc.structure();
+        y.fill(0.0);
+        for c in 0..x.len() {
+            let (mut acc, xc) = (0.0, x[c]);
+            for p in colptr[c]..colptr[c + 1] {
+                let (r, v) = (rowval[p], self.values[p]);
+                acc += v * x[r];
+                if r != c {
+                    y[r] += v * xc;
+                }
+            }
+            y[c] += acc;
         }
     }
 }
@@ -227,27 +272,118 @@ fn inf_norm(h_upper: &Triplets, n: usize) -> f64 {
     rows.into_iter().fold(0.0, f64::max)
 }
 
-/// Smallest eigenvalue by inertia bisection on the Gershgorin interval.
+/// Smallest eigenvalue, by inertia tests on the Gershgorin interval.
 pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
     let mut inertia = ShiftedInertia::default();
     inertia.load(h_upper);
-    lambda_min_with(&mut inertia, h_upper, n)
+    lambda_min_with(&mut inertia, h_upper, n, None)
 }
 
-fn lambda_min_with(inertia: &mut ShiftedInertia, h_upper: &Triplets, n: usize) -> f64 {
+/// `λ_min` of the loaded matrix. `known` is a bracket the caller's inertia tests have
+/// already established (`λ_min > lo`, `λ_min ≤ hi`), if any.
+fn lambda_min_with(
+    inertia: &mut ShiftedInertia,
+    h_upper: &Triplets,
+    n: usize,
+    known: Option<(f64, f64)>,
+) -> f64 {
     let r = inf_norm(h_upper, n);
     let tol = LAMBDA_TOL * r.max(1.0);
-    // λ_min ∈ [−r, r]; invariant: λ_min ≥ lo, λ_min < hi.
+    // λ_min ∈ [−r, r]; invariant: λ_min ≥ lo, λ_min < hi. Plain bisection would need
+    // ~40 factorizations. Each positive definite test at σ ≤ λ_min, though, also gives
+    // (H − σI)⁻¹: a few inverse-iteration solves with it give a Rayleigh quotient θ,
+    // and λ_min ≤ θ. The next test is then a shot just below θ instead of the midpoint,
+    // and it usually ends the search within two or three factorizations. Only inertia
+    // tests move `lo`, so the result is certified to the same tolerance as bisection.
     let (mut lo, mut hi) = (-r - tol, r + tol);
+    if let Some((a, b)) = known {
+        (lo, hi) = (lo.max(a), hi.min(b));
+    }
+    if n == 0 {
+        return 0.0;
+    }
+    let mut x = start_vector(n);
+    let (mut hx, mut y) = (vec![0.0; n], vec![0.0; n]);
+    let mut shot: Option<f64> = None;
+    // A shot that does not halve the bracket is followed by a bisection step, so the
+    // search is never slower than bisection by more than a factor of two.
+    let mut last_width = hi - lo;
+    let mut force_mid = false;
     while hi - lo > tol {
         let mid = 0.5 * (lo + hi);
-        if inertia.is_pd(-mid) {
-            lo = mid;
+        let sigma = match shot.take() {
+            Some(s) if !force_mid && s > lo && s < hi => s,
+            _ => mid,
+        };
+        if inertia.is_pd(-sigma) {
+            lo = sigma;
+            let (theta, res) = inverse_iteration(inertia, sigma, tol, &mut x, &mut hx, &mut y);
+            // λ_min ≤ θ; the margin covers θ's rounding (≲ √n·ε·‖H‖ ≪ tol/4).
+            hi = hi.min(theta + 0.25 * tol);
+            shot = Some(theta - (0.5 * tol).max(res));
         } else {
-            hi = mid;
+            hi = sigma;
         }
+        let width = hi - lo;
+        force_mid = !force_mid && width > 0.5 * last_width;
+        last_width = width;
     }
     0.5 * (lo + hi)
+}
+
+/// A fixed start for inverse iteration with a component along every eigenvector in
+/// general position: a deterministic pseudo-random unit vector (the same for every call,
+/// so a step solved again takes the same path).
+fn start_vector(n: usize) -> Vec<f64> {
+    let mut s: u64 = 0x9e3779b97f4a7c15;
+    let mut x: Vec<f64> = (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            0.5 + (s >> 11) as f64 / (1u64 << 53) as f64
+        })
+        .collect();
+    let norm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    x.iter_mut().for_each(|v| *v /= norm);
+    x
+}
+
+/// Inverse iteration with the held factorization of `H − σI` (positive definite, so it
+/// converges to λ_min's eigenvector). Returns the Rayleigh quotient θ of the last iterate
+/// and its residual ‖Hx − θx‖ (x of unit length): some eigenvalue lies within it of θ.
+fn inverse_iteration(
+    inertia: &mut ShiftedInertia,
+    sigma: f64,
+    tol: f64,
+    x: &mut [f64],
+    hx: &mut [f64],
+    y: &mut [f64],
+) -> (f64, f64) {
+    const SOLVES: usize = 6;
+    let (mut theta, mut res) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..SOLVES {
+        y.copy_from_slice(x);
+        inertia.solve(y);
+        let norm = y.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(norm.is_finite() && norm > 0.0) {
+            break;
+        }
+        x.iter_mut().zip(y.iter()).for_each(|(a, b)| *a = b / norm);
+        inertia.mul(x, hx);
+        theta = x.iter().zip(hx.iter()).map(|(a, b)| a * b).sum::<f64>();
+        res = x
+            .iter()
+            .zip(hx.iter())
+            .map(|(a, b)| (b - theta * a).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        // Converged, or close enough that the next shot's factorization does the rest.
+        if res <= 0.25 * tol || res <= 1e-3 * (theta - sigma) {
+            break;
+        }
+    }
+    (theta, res)
 }
 
 #[cfg(test)]
@@ -284,15 +420,60 @@ mod tests {
         t
     }
 
-    /// The inertia bisection agrees with a dense eigen-decomposition.
+    /// The search is within its tolerance of a dense eigen-decomposition's `λ_min`.
+    fn assert_lambda_min(t: &Triplets, what: &str) {
+        let n = t.rows;
+        let eig = SymmetricEigen::new(dense(t)).eigenvalues.min();
+        let l = lambda_min(t, n);
+        // Half the search tolerance, plus the dense solver's own rounding.
+        let tol = 0.5 * LAMBDA_TOL * inf_norm(t, n).max(1.0) + 1e-13;
+        assert!(
+            (l - eig).abs() <= tol,
+            "{what}: search {l:e} vs eigen {eig:e}"
+        );
+    }
+
     #[test]
     fn lambda_min_matches_dense_eigen_works() {
         for (seed, diag) in [(1, 0.0), (2, 3.0), (3, -2.0)] {
-            let t = random_sym(30, seed, diag);
-            let eig = SymmetricEigen::new(dense(&t)).eigenvalues.min();
-            let l = lambda_min(&t, 30);
-            assert!((l - eig).abs() < 1e-9, "bisection {l} vs eigen {eig}");
+            assert_lambda_min(&random_sym(30, seed, diag), "banded random");
         }
+        assert_lambda_min(&random_sym(200, 4, 0.5), "banded random, n = 200");
+    }
+
+    /// Where inverse iteration converges slowly or not at all to one vector — a multiple
+    /// smallest eigenvalue, a cluster narrower than the gap, an exactly singular matrix —
+    /// the tests still bracket `λ_min`.
+    #[test]
+    fn lambda_min_hard_spectra_works() {
+        let diagonal = |d: &[f64]| {
+            let mut t = Triplets::new(d.len(), d.len());
+            d.iter().enumerate().for_each(|(i, &v)| t.push(i, i, v));
+            t
+        };
+        let mut d = vec![1.0; 12];
+        d[3] = -0.25;
+        d[7] = -0.25;
+        d[10] = -0.25;
+        assert_lambda_min(&diagonal(&d), "triple eigenvalue");
+        let mut d: Vec<f64> = (0..12).map(|i| 0.3 + 0.1 * i as f64).collect();
+        d[2] = -0.5;
+        d[9] = -0.5 + 3e-12;
+        assert_lambda_min(&diagonal(&d), "cluster below the tolerance");
+        d[9] = -0.5 + 1e-7;
+        assert_lambda_min(&diagonal(&d), "cluster above the tolerance");
+        // A path graph's Laplacian: positive semidefinite with λ_min = 0 exactly.
+        let n = 40;
+        let mut t = Triplets::new(n, n);
+        for i in 0..n {
+            let deg = if i == 0 || i == n - 1 { 1.0 } else { 2.0 };
+            t.push(i, i, deg);
+            if i + 1 < n {
+                t.push(i, i + 1, -1.0);
+            }
+        }
+        assert_lambda_min(&t, "singular Laplacian");
+        assert_lambda_min(&diagonal(&[-3.0]), "one variable");
     }
 
     /// The rule's outcome equals the dense-eigenvalue rule.

@@ -73,20 +73,25 @@ impl QpBackend for Shadow {
             s.worst_stat = s.worst_stat.max(ef.stationarity_rel);
             // Clarabel's point violates the equalities by ~1e-10 and so can undercut the true
             // optimum; the Lagrangian with the exact multipliers removes that (weak duality:
-            // f(x) + y*ᵀ(Ax − b) ≥ f* for every x within the bounds).
-            let mut corr = er.objective;
-            for k in 0..self.data.a_eq.v.len() {
-                let (i, j, v) = (
-                    self.data.a_eq.i[k],
-                    self.data.a_eq.j[k],
-                    self.data.a_eq.v[k],
-                );
-                corr += f.y_eq[i] * v * r.x[j];
-            }
-            for i in 0..self.data.b_eq.len() {
-                corr -= f.y_eq[i] * self.data.b_eq[i];
-            }
-            let d = ef.objective - corr;
+            // f(x) + y*ᵀ(Ax − b) ≥ f* for every x within the bounds). Both points are
+            // priced by it: the multipliers reach 1e5 at step 0, where the active-set
+            // point's round-off residual (1e-14) alone moves its bare objective by 1e-9.
+            let priced = |x: &[f64], objective: f64| {
+                let mut l = objective;
+                for k in 0..self.data.a_eq.v.len() {
+                    let (i, j, v) = (
+                        self.data.a_eq.i[k],
+                        self.data.a_eq.j[k],
+                        self.data.a_eq.v[k],
+                    );
+                    l += f.y_eq[i] * v * x[j];
+                }
+                for i in 0..self.data.b_eq.len() {
+                    l -= f.y_eq[i] * self.data.b_eq[i];
+                }
+                l
+            };
+            let d = priced(&f.x, ef.objective) - priced(&r.x, er.objective);
             s.worst_obj = s.worst_obj.max(d.abs());
             s.max_obj_excess = s.max_obj_excess.max(d);
         }
