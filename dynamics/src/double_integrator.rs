@@ -15,6 +15,9 @@ pub struct DoubleIntegrator;
 impl Dynamics<4, 2> for DoubleIntegrator {
     const STATE_NAMES: [&'static str; 4] = ["p_x", "p_y", "v_x", "v_y"];
     const INPUT_NAMES: [&'static str; 2] = ["a_x", "a_y"];
+    // Linear: no curvature anywhere.
+    const NONLINEAR_STATES: [bool; 4] = [false; 4];
+    const NONLINEAR_INPUTS: [bool; 2] = [false; 2];
 
     fn rhs<T: Scalar>(&self, x: &SVector<T, 4>, u: &SVector<T, 2>) -> SVector<T, 4> {
         SVector::from([x[2], x[3], u[0], u[1]])

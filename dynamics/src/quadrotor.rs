@@ -59,6 +59,12 @@ impl Dynamics<10, 3> for Quadrotor {
         "omega_phi",
     ];
     const INPUT_NAMES: [&'static str; 3] = ["u_theta", "u_phi", "u_thrust"];
+    // Only the attitude loop (angles, their rates and commands) is nonlinear: position
+    // and velocity integrate, and the thrust enters the vertical acceleration linearly.
+    const NONLINEAR_STATES: [bool; 10] = [
+        false, false, false, true, true, false, false, false, true, true,
+    ];
+    const NONLINEAR_INPUTS: [bool; 3] = [true, true, false];
 
     fn rhs<T: Scalar>(&self, x: &SVector<T, 10>, u: &SVector<T, 3>) -> SVector<T, 10> {
         let (th, ph) = (x[3], x[4]);

@@ -43,6 +43,8 @@ impl Satellite {
 impl Dynamics<4, 2> for Satellite {
     const STATE_NAMES: [&'static str; 4] = ["r", "theta", "v_r", "omega"];
     const INPUT_NAMES: [&'static str; 2] = ["F_r", "F_theta"];
+    // The orbit is rotation invariant: nothing depends on θ, whose rate is ω.
+    const NONLINEAR_STATES: [bool; 4] = [true, false, true, true];
 
     fn rhs<T: Scalar>(&self, x: &SVector<T, 4>, u: &SVector<T, 2>) -> SVector<T, 4> {
         let (r, v, w) = (x[0], x[2], x[3]);
