@@ -1278,6 +1278,18 @@ impl Core {
                 _ => {}
             }
             last = eq;
+            // The equalities hold to round-off and the working set stands, but stationarity
+            // does not: at this penalty the inner solves lost the digits it needs (the
+            // penalty is K₀'s (2,2) block; the narrow path's agents passing each other
+            // sat here at 1e-14 until the iteration limit). A larger one gives them back.
+            if !ok && slow && rel <= TOL_EQ_FLOOR && self.pen < PENALTY && self.changes == changes {
+                self.set_penalty((self.pen * PENALTY_STEP).min(PENALTY));
+                self.refactor()?;
+                aa.clear();
+                last = f64::INFINITY;
+                raised = true;
+                continue;
+            }
             if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY && !raised {
                 self.set_penalty((self.pen / PENALTY_STEP).max(MIN_PENALTY));
                 self.refactor()?;
