@@ -280,7 +280,8 @@ pub fn lambda_min(h_upper: &Triplets, n: usize) -> f64 {
 }
 
 /// `λ_min` of the loaded matrix. `known` is a bracket the caller's inertia tests have
-/// already established (`λ_min > lo`, `λ_min ≤ hi`), if any.
+/// already established (`lo ≤ λ_min ≤ hi`, within the search tolerance), if any. When
+/// `λ_min` lies just above `lo`, every test fails and the search is plain bisection.
 fn lambda_min_with(
     inertia: &mut ShiftedInertia,
     h_upper: &Triplets,
@@ -289,7 +290,7 @@ fn lambda_min_with(
 ) -> f64 {
     let r = inf_norm(h_upper, n);
     let tol = LAMBDA_TOL * r.max(1.0);
-    // λ_min ∈ [−r, r]; invariant: λ_min ≥ lo, λ_min < hi. Plain bisection would need
+    // λ_min ∈ [−r, r]; invariant: lo ≤ λ_min ≤ hi (to rounding). Plain bisection would need
     // ~40 factorizations. Each positive definite test at σ ≤ λ_min, though, also gives
     // (H − σI)⁻¹: a few inverse-iteration solves with it give a Rayleigh quotient θ,
     // and λ_min ≤ θ. The next test is then a shot just below θ instead of the midpoint,
