@@ -155,9 +155,9 @@ struct ShiftedInertia {
     /// The diagonal of the last test, `base + σ`.
     shifted: Vec<f64>,
     all: Vec<usize>,
-    /// The `σ` of the factorization held, when it is of a positive definite `H + σI`
-    /// (only then does [`ShiftedInertia::solve`] apply).
-    pd_at: Option<f64>,
+    /// Whether the factorization held is of the loaded `H` and positive definite (only
+    /// then does [`ShiftedInertia::solve`] apply).
+    holds_pd: bool,
 }
 
 impl ShiftedInertia {
@@ -197,7 +197,7 @@ impl ShiftedInertia {
             self.shifted = vec![0.0; n];
         }
         self.csc.values_into(t, &mut self.values);
-        self.pd_at = None;
+        self.holds_pd = false;
         self.base.clear();
         self.base.extend(self.diag.iter().map(|&p| self.values[p]));
         // The off-diagonal values once; each shift then updates the diagonal only.
@@ -227,23 +227,22 @@ impl ShiftedInertia {
             Ok(()) => f.positive_inertia() == n && f.D.iter().all(|d| *d > 0.0 && d.is_finite()),
             Err(_) => false,
         };
-        self.pd_at = pd.then_some(sigma);
+        self.holds_pd = pd;
         pd
     }
 
     /// `b ← (H + σI)⁻¹ b` with the factorization of the last test, which must have been
     /// positive definite.
     fn solve(&mut self, b: &mut [f64]) {
-        debug_assert!(
-            self.pd_at.is_some(),
-            "no positive definite factorization held"
-        );
+        debug_assert!(self.holds_pd, "no positive definite factorization held");
         if let Some(f) = self.f.as_mut() {
             f.solve(b);
         }
     }
 
-    /// `y = H x` from the stored upper triangle.
+    /// `y = H x` from the stored upper triangle, column by column. Not
+    /// [`Triplets::sym_upper_mul_add`]: that sums in triplet order, and the search's
+    /// shots, and so the shift's last bits, follow these sums.
     fn mul(&self, x: &[f64], y: &mut [f64]) {
         let (colptr, rowval) = self.csc.structure();
         y.fill(0.0);
