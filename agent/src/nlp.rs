@@ -354,16 +354,6 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
         let mut h_constraints = Triplets::new(n, n);
         let multipliers_zero = lambda.iter().chain(nu).all(|&l| l == 0.0);
         let nz = NX + NU;
-        // The model's curvature lives among its nonlinear arguments only; other pairs are
-        // zero exactly, and skipping their AD passes is most of the passes for the
-        // quadrotors and all of them for the double integrator.
-        let curved = |a: usize| {
-            if a < NX {
-                M::NONLINEAR_STATES[a]
-            } else {
-                M::NONLINEAR_INPUTS[a - NX]
-            }
-        };
         for (bi, b) in self.dyn_blocks.iter().enumerate() {
             let (x, u) = self.block_input(b, z);
             let row0 = NX * bi;
@@ -392,8 +382,11 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             let lam = &lambda[row0..row0 + NX];
             for (ia, &(a, ca)) in cols.iter().enumerate() {
                 for &(bb, cb) in &cols[ia..] {
-                    // With zero multipliers (t = 0) the curvature is zero: skip the AD pass.
-                    let val: f64 = if multipliers_zero || !(curved(a) && curved(bb)) {
+                    // With zero multipliers (t = 0) the curvature is zero, and so it is
+                    // outside the model's nonlinear arguments: skip the AD pass (most of
+                    // the quadrotors' passes, all of the double integrator's).
+                    let curved = M::nonlinear_arg(a) && M::nonlinear_arg(bb);
+                    let val: f64 = if multipliers_zero || !curved {
                         0.0
                     } else {
                         let (xh, uh) = seeded_hyper(&x, &u, a, bb);

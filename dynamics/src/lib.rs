@@ -41,6 +41,15 @@ pub trait Dynamics<const NX: usize, const NU: usize> {
     /// The inputs' half of [`Dynamics::NONLINEAR_STATES`].
     const NONLINEAR_INPUTS: [bool; NU] = [true; NU];
 
+    /// Whether argument `a` (states `0..NX`, then inputs) is marked nonlinear.
+    fn nonlinear_arg(a: usize) -> bool {
+        if a < NX {
+            Self::NONLINEAR_STATES[a]
+        } else {
+            Self::NONLINEAR_INPUTS[a - NX]
+        }
+    }
+
     /// The right-hand side `f(x, u)`.
     fn rhs<T: Scalar>(&self, x: &SVector<T, NX>, u: &SVector<T, NU>) -> SVector<T, NX>;
 }
@@ -60,13 +69,6 @@ mod tests {
         spread: [f64; NX],
         u_spread: [f64; NU],
     ) {
-        let marked = |a: usize| {
-            if a < NX {
-                M::NONLINEAR_STATES[a]
-            } else {
-                M::NONLINEAR_INPUTS[a - NX]
-            }
-        };
         let mut s: u64 = 7;
         let mut rnd = || {
             s = s
@@ -101,7 +103,7 @@ mod tests {
                         let xs = SVector::from_fn(|k, _| seed(k, x[k]));
                         let us = SVector::from_fn(|k, _| seed(k + NX, u[k]));
                         let next = sampled.step(&xs, &us);
-                        if !(marked(a) && marked(b)) {
+                        if !(M::nonlinear_arg(a) && M::nonlinear_arg(b)) {
                             for k in 0..NX {
                                 assert_eq!(
                                     next[k].eps1eps2, 0.0,
