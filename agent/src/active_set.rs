@@ -1232,6 +1232,18 @@ impl Core {
         self.outer = outer;
     }
 
+    /// The multiplier loop's penalty one step up (`up`) or down, within
+    /// `[MIN_PENALTY, PENALTY]`, and `K₀` factored for it.
+    fn step_penalty(&mut self, up: bool) -> Result<(), Fail> {
+        let pen = if up {
+            (self.pen * PENALTY_STEP).min(PENALTY)
+        } else {
+            (self.pen / PENALTY_STEP).max(MIN_PENALTY)
+        };
+        self.set_penalty(pen);
+        self.refactor()
+    }
+
     fn solve_loop(&mut self, max_changes: u32) -> Result<(), Fail> {
         self.clip();
         self.outer = 0;
@@ -1247,8 +1259,7 @@ impl Core {
                 // digits that refinement needs. A larger one still converges, slower.
                 Err(Fail::Numerical(_)) if self.pen < PENALTY && self.outer < MAX_OUTER => {
                     self.outer += 1;
-                    self.set_penalty((self.pen * PENALTY_STEP).min(PENALTY));
-                    self.refactor()?;
+                    self.step_penalty(true)?;
                     self.y = yhat;
                     self.clip();
                     aa.clear();
@@ -1283,16 +1294,14 @@ impl Core {
             // penalty is K₀'s (2,2) block; the narrow path's agents passing each other
             // sat here at 1e-14 until the iteration limit). A larger one gives them back.
             if !ok && slow && rel <= TOL_EQ_FLOOR && self.pen < PENALTY && self.changes == changes {
-                self.set_penalty((self.pen * PENALTY_STEP).min(PENALTY));
-                self.refactor()?;
+                self.step_penalty(true)?;
                 aa.clear();
                 last = f64::INFINITY;
                 raised = true;
                 continue;
             }
             if slow && rel > TOL_EQ_FLOOR && self.pen > MIN_PENALTY && !raised {
-                self.set_penalty((self.pen / PENALTY_STEP).max(MIN_PENALTY));
-                self.refactor()?;
+                self.step_penalty(false)?;
                 aa.clear();
                 continue;
             }
