@@ -52,7 +52,7 @@
 use crate::ldl_solve::LdlSolve;
 use crate::qp::{
     bound_scale, validate, ClarabelQp, PresolveCaches, Presolved, QpBackend, QpData, QpSetupError,
-    QpSolution, QpStatus,
+    QpSolution, QpStatus, QpWork,
 };
 use clarabel::algebra::CscMatrix;
 use clarabel::qdldl::{QDLDLFactorisation, QDLDLSettingsBuilder};
@@ -1546,6 +1546,13 @@ impl ActiveSetQp {
         (self.core.factorizations, self.core.k0_solves)
     }
 
+    fn work_done(&self) -> QpWork {
+        QpWork {
+            factorizations: self.core.factorizations.into(),
+            solves: self.core.k0_solves,
+        }
+    }
+
     /// Forget the point, the multipliers and the working set.
     fn reset(&mut self) {
         let c = &mut self.core;
@@ -1683,6 +1690,10 @@ impl QpBackend for ActiveSetQp {
     fn set_tuning(&mut self, t: f64) {
         self.core.set_penalty(t);
     }
+
+    fn work(&self) -> QpWork {
+        self.work_done()
+    }
 }
 
 /// [`ActiveSetQp`], and Clarabel for any QP it cannot solve.
@@ -1801,6 +1812,10 @@ impl QpBackend for ActiveSetWithFallback {
 
     fn set_tuning(&mut self, t: f64) {
         self.fast.set_tuning(t)
+    }
+
+    fn work(&self) -> QpWork {
+        self.fast.work()
     }
 }
 

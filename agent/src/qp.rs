@@ -116,6 +116,30 @@ pub trait QpBackend: Send {
     }
     /// Start the next solve from this tuning (from [`QpBackend::tuning`]).
     fn set_tuning(&mut self, _t: f64) {}
+    /// Linear algebra done since the backend was made, for backends that count it.
+    fn work(&self) -> QpWork {
+        QpWork::default()
+    }
+}
+
+/// A backend's linear-algebra work ([`QpBackend::work`]): deterministic for a given QP
+/// sequence, so two versions of the solver can be compared without timing noise.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct QpWork {
+    /// Numeric factorizations of the KKT matrix.
+    pub factorizations: u64,
+    /// Back-substitutions with its factors.
+    pub solves: u64,
+}
+
+impl std::ops::Sub for QpWork {
+    type Output = QpWork;
+    fn sub(self, o: QpWork) -> QpWork {
+        QpWork {
+            factorizations: self.factorizations.saturating_sub(o.factorizations),
+            solves: self.solves.saturating_sub(o.solves),
+        }
+    }
 }
 
 /// Setting a backend up failed (malformed data); distinct from a solve that does not converge.
@@ -748,6 +772,9 @@ impl<B: QpBackend> QpBackend for InequalityRows<B> {
     fn set_tuning(&mut self, t: f64) {
         self.inner.set_tuning(t)
     }
+    fn work(&self) -> QpWork {
+        self.inner.work()
+    }
 }
 
 /// A backend wrapper that records every QP it is given: the data of each setup and the
@@ -851,6 +878,9 @@ impl QpBackend for Recording {
     }
     fn set_tuning(&mut self, t: f64) {
         self.inner.set_tuning(t)
+    }
+    fn work(&self) -> QpWork {
+        self.inner.work()
     }
 }
 

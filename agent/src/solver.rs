@@ -60,6 +60,8 @@ pub struct StepReport {
     pub qp_solves: u32,
     /// Backend iterations summed over the step's QPs.
     pub qp_iterations: u64,
+    /// The backend's linear-algebra work in the step ([`crate::qp::QpBackend::work`]).
+    pub qp_work: crate::qp::QpWork,
     /// Outer iterations in which the constraint curvature was dropped.
     pub dropped_curvature: u32,
     /// Largest `|w − z̄|` over shared variables after each inner iteration (`L·K` values).
@@ -99,6 +101,8 @@ impl StepReport {
             qp_fallbacks: self.qp_fallbacks,
             qp_backend_fallbacks: self.qp_backend_fallbacks,
             qp_iterations: self.qp_iterations,
+            kkt_factorizations: self.qp_work.factorizations,
+            kkt_solves: self.qp_work.solves,
             dropped_curvature: self.dropped_curvature,
             wall_time: self.wall_time,
             wait_time: self.wait_time,
@@ -443,6 +447,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         tr: &mut dyn Transport,
     ) -> Result<StepReport, TransportError> {
         let started = Instant::now();
+        let work = self.qp.work();
         let lay = self.layout.clone();
         let n = lay.n;
         let mut w = self.candidate(x0);
@@ -460,6 +465,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
             qp_backend_fallbacks: 0,
             qp_solves: 0,
             qp_iterations: 0,
+            qp_work: Default::default(),
             dropped_curvature: 0,
             consensus_residual: Vec::with_capacity(
                 self.settings.sqp_iterations * self.settings.admm_iterations,
@@ -556,6 +562,7 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
         self.omit_change_once = false;
         report.task_parameters = w_local[lay.own_range(BlockKind::Params)].to_vec();
         report.w = w_local;
+        report.qp_work = self.qp.work() - work;
         report.wall_time = started.elapsed().as_secs_f64();
         report.wait_time = wait;
         Ok(report)

@@ -28,6 +28,8 @@ struct Figures {
     /// Per QP solve (an agent's QP time over its solves).
     per_qp: f64,
     iterations_per_qp: f64,
+    /// Back-substitutions per QP solve (the active-set backend's; 0 with Clarabel).
+    solves_per_qp: f64,
     fallbacks: u64,
 }
 
@@ -41,6 +43,7 @@ fn figures(s: &Summary) -> Figures {
         wait: m(&|r| r.wait_time_s),
         per_qp: m(&|r| r.qp_time_s * r.agents.len() as f64 / r.qp_solves.max(1) as f64),
         iterations_per_qp: m(&|r| r.qp_iterations as f64 / r.qp_solves.max(1) as f64),
+        solves_per_qp: m(&|r| r.kkt_solves as f64 / r.qp_solves.max(1) as f64),
         fallbacks: s.qp_backend_fallbacks,
     }
 }
@@ -67,8 +70,17 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
     )?;
     writeln!(
         out,
-        "  {:<11} {:<11} {:>8} {:>8} {:>10} {:>8} {:>9} {:>8} {:>9}",
-        "backend", "mode", "step s", "qp s", "linearize", "wait s", "per QP", "it/QP", "fallbacks"
+        "  {:<11} {:<11} {:>8} {:>8} {:>10} {:>8} {:>9} {:>8} {:>8} {:>9}",
+        "backend",
+        "mode",
+        "step s",
+        "qp s",
+        "linearize",
+        "wait s",
+        "per QP",
+        "it/QP",
+        "LDL/QP",
+        "fallbacks"
     )?;
     let mut steps_by: Vec<(QpBackendKind, f64, f64)> = Vec::new();
     let mut identical = Vec::new();
@@ -85,14 +97,22 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
         };
         let (ip, _) = run_in_process(&sb, &opts("in-process"))?;
         let (mp, _) = run_processes(&sb, &opts("processes"), Arc::new(AtomicBool::new(false)))?;
+        // The linear-algebra work is as deterministic as the trajectories.
+        let work = |s: &Summary| -> Vec<(u64, u64)> {
+            s.per_step
+                .iter()
+                .map(|r| (r.kkt_factorizations, r.kkt_solves))
+                .collect()
+        };
         let same = std::fs::read(dir.join("in-process/trajectories.csv"))?
-            == std::fs::read(dir.join("processes/trajectories.csv"))?;
+            == std::fs::read(dir.join("processes/trajectories.csv"))?
+            && work(&ip) == work(&mp);
         identical.push((b, same));
         let (fi, fp) = (figures(&ip), figures(&mp));
         for (mode, f) in [("in-process", &fi), ("processes", &fp)] {
             writeln!(
                 out,
-                "  {:<11} {:<11} {:>8.3} {:>8.3} {:>10.3} {:>8.3} {:>6.0} us {:>8.1} {:>9}",
+                "  {:<11} {:<11} {:>8.3} {:>8.3} {:>10.3} {:>8.3} {:>6.0} us {:>8.1} {:>8} {:>9}",
                 backend_name(b),
                 mode,
                 f.step,
@@ -101,6 +121,10 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
                 f.wait,
                 f.per_qp * 1e6,
                 f.iterations_per_qp,
+                match b {
+                    QpBackendKind::ActiveSet => format!("{:.2}", f.solves_per_qp),
+                    QpBackendKind::Clarabel => "-".into(),
+                },
                 f.fallbacks
             )?;
         }
@@ -127,7 +151,7 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
     for (b, same) in identical {
         writeln!(
             out,
-            "  {}: trajectories bit-identical in both modes: {same}",
+            "  {}: trajectories bit-identical and the same linear-algebra work in both modes: {same}",
             backend_name(b)
         )?;
     }

@@ -72,6 +72,8 @@ fn summary_reference_documents_every_field_works() {
         wait_share: 0.0,
         qp_backend_fallbacks: 0,
         qp_iterations: 0,
+        kkt_factorizations: 0,
+        kkt_solves: 0,
         qp_time_s: 0.0,
         linearize_time_s: 0.0,
         wait_time_s: 0.0,

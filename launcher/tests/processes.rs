@@ -174,6 +174,25 @@ fn processes_match_in_process_and_removal_takes_effect_works() {
     let a = std::fs::read(dir.join("mp/trajectories.csv")).unwrap();
     let b = std::fs::read(dir.join("ip/trajectories.csv")).unwrap();
     assert!(a == b, "multi-process and in-process trajectories differ");
+    // The active-set backend's linear-algebra work is as deterministic: the same
+    // factorizations and back-substitutions in every step, in both modes.
+    let work = |d: &str| -> Vec<(u64, u64)> {
+        summary(&dir.join(d))["per_step"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                let n = |k: &str| r[k].as_u64().unwrap();
+                (n("kkt_factorizations"), n("kkt_solves"))
+            })
+            .collect()
+    };
+    let (wm, wi) = (work("mp"), work("ip"));
+    assert_eq!(wm, wi, "the two modes did different linear algebra");
+    assert!(
+        wm.iter().all(|&(f, s)| f > 0 && s > 0),
+        "a step without factorizations or back-substitutions: {wm:?}"
+    );
     let r = rows(&dir.join("mp"));
     for agent in [2, 4] {
         assert_eq!(

@@ -58,6 +58,12 @@ pub struct StepRecord {
     /// interior-point iterations), summed.
     #[serde(default)]
     pub qp_iterations: u64,
+    /// KKT factorizations of the QP backend, summed over agents (0 with Clarabel).
+    #[serde(default)]
+    pub kkt_factorizations: u64,
+    /// Back-substitutions with the KKT factors, summed over agents (0 with Clarabel).
+    #[serde(default)]
+    pub kkt_solves: u64,
     /// Mean over agents of the time in QP setups and solves, s.
     #[serde(default, deserialize_with = "null_is_nan")]
     pub qp_time_s: f64,
@@ -128,6 +134,8 @@ pub fn record_step(
         rec.wait_share += a.stats.wait_time / a.stats.wall_time.max(1e-12) * share;
         rec.qp_backend_fallbacks += a.stats.qp_backend_fallbacks;
         rec.qp_iterations += a.stats.qp_iterations;
+        rec.kkt_factorizations += a.stats.kkt_factorizations;
+        rec.kkt_solves += a.stats.kkt_solves;
         rec.qp_time_s += a.stats.qp_time * share;
         rec.linearize_time_s += a.stats.linearize_time * share;
         rec.wait_time_s += a.stats.wait_time * share;

@@ -85,6 +85,10 @@ pub struct StepStats {
     /// QP backend iterations (working-set changes plus multiplier updates, or
     /// interior-point iterations).
     pub qp_iterations: u64,
+    /// KKT factorizations of the QP backend (0 for backends that do not count them).
+    pub kkt_factorizations: u64,
+    /// Back-substitutions with the KKT factors (0 for backends that do not count them).
+    pub kkt_solves: u64,
     /// Outer iterations whose constraint curvature was dropped.
     pub dropped_curvature: u32,
     /// Wall time of the agent's step, s.
