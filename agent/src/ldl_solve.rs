@@ -31,9 +31,11 @@ pub struct LdlSolve {
     col_idx: Vec<usize>,
     fwd: Schedule,
     bwd: Schedule,
-    /// Per column entry of `L`: its positions in the forward and backward layouts.
-    to_fwd: Vec<u32>,
-    to_bwd: Vec<u32>,
+    /// Per entry of the forward and backward layouts: its index among `L`'s column
+    /// entries (the values are gathered in layout order: about half the time of scattering
+    /// them, which was a quarter of a refactorization).
+    from_fwd: Vec<u32>,
+    from_bwd: Vec<u32>,
     dinv: Vec<f64>,
     work: Vec<f64>,
 }
@@ -50,8 +52,8 @@ struct Schedule {
 
 impl Schedule {
     /// Lay out `lists[i]` (the unknowns that unknown `i` reads, with their entries of `L`)
-    /// in the order of `order`; `to[e]` receives the position of entry `e`.
-    fn build(order: &[u32], lists: &[Vec<(u32, u32)>], to: &mut [u32]) -> Self {
+    /// in the order of `order`; also returns, per position, the entry of `L` it holds.
+    fn build(order: &[u32], lists: &[Vec<(u32, u32)>]) -> (Self, Vec<u32>) {
         let nnz: usize = lists.iter().map(Vec::len).sum();
         let mut s = Schedule {
             at: order.to_vec(),
@@ -59,15 +61,16 @@ impl Schedule {
             idx: Vec::with_capacity(nnz),
             val: vec![0.0; nnz],
         };
+        let mut from = Vec::with_capacity(nnz);
         s.ptr.push(0);
         for &i in order {
             for &(j, e) in &lists[i as usize] {
-                to[e as usize] = s.idx.len() as u32;
                 s.idx.push(j);
+                from.push(e);
             }
             s.ptr.push(s.idx.len() as u32);
         }
-        s
+        (s, from)
     }
 }
 
@@ -106,9 +109,11 @@ impl LdlSolve {
         if !same {
             self.build_pattern(f);
         }
-        for (k, &v) in l.nzval.iter().enumerate() {
-            self.fwd.val[self.to_fwd[k] as usize] = v;
-            self.bwd.val[self.to_bwd[k] as usize] = v;
+        for (d, &k) in self.fwd.val.iter_mut().zip(&self.from_fwd) {
+            *d = l.nzval[k as usize];
+        }
+        for (d, &k) in self.bwd.val.iter_mut().zip(&self.from_bwd) {
+            *d = l.nzval[k as usize];
         }
         self.dinv.copy_from_slice(&f.Dinv);
         for (s, &p) in self.scale.iter_mut().zip(&self.perm) {
@@ -150,10 +155,8 @@ impl LdlSolve {
                 cols[j].push((i as u32, k as u32));
             }
         }
-        self.to_fwd = vec![0; nnz];
-        self.to_bwd = vec![0; nnz];
-        self.fwd = Schedule::build(&level_order(&rows, 0..n), &rows, &mut self.to_fwd);
-        self.bwd = Schedule::build(&level_order(&cols, (0..n).rev()), &cols, &mut self.to_bwd);
+        (self.fwd, self.from_fwd) = Schedule::build(&level_order(&rows, 0..n), &rows);
+        (self.bwd, self.from_bwd) = Schedule::build(&level_order(&cols, (0..n).rev()), &cols);
         self.dinv = vec![0.0; n];
         self.work = vec![0.0; n];
     }

@@ -213,8 +213,11 @@ pub(crate) struct Presolved {
     pub kept: Vec<usize>,
     /// Rows that fixed a variable: (row, column, coefficient), in elimination order.
     eliminated: Vec<(usize, usize, f64)>,
-    /// Rows as sparse lists (duplicates summed).
-    rows: Vec<Vec<(usize, f64)>>,
+    /// Rows as sparse lists (duplicates summed, zeros dropped): row `r` is
+    /// `row_entries[row_ptr[r]..row_ptr[r + 1]]`. One flat list rather than a vector per
+    /// row: building and dropping 800 small vectors was a tenth of a setup.
+    row_ptr: Vec<usize>,
+    row_entries: Vec<(usize, f64)>,
     /// Per eliminated row (in `eliminated`'s order), the terms of the stationarity
     /// residual of its variable: `P` entries `(column, value)` and kept rows' `A` entries
     /// `(row, value)`. Recovery needs that residual there only.
@@ -257,19 +260,22 @@ impl Presolved {
     pub fn with_caches(data: &QpData, caches: &mut PresolveCaches) -> Self {
         let n = data.q.len();
         let m_eq = data.b_eq.len();
-        let mut rows: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m_eq];
+        let mut row_ptr = Vec::with_capacity(m_eq + 1);
+        let mut row_entries = Vec::with_capacity(data.a_eq.v.len());
         {
             let mut t = Triplets::new(data.a_eq.cols, data.a_eq.rows);
             for k in 0..data.a_eq.v.len() {
                 t.push_unchecked(data.a_eq.j[k], data.a_eq.i[k], data.a_eq.v[k]);
             }
             let csr = caches.a_rows.to_csc(&t); // columns of Aᵀ = rows of A, sorted and summed
-            for (r, row) in rows.iter_mut().enumerate() {
+            row_ptr.push(0);
+            for r in 0..m_eq {
                 for p in csr.colptr[r]..csr.colptr[r + 1] {
                     if csr.nzval[p] != 0.0 {
-                        row.push((csr.rowval[p], csr.nzval[p]));
+                        row_entries.push((csr.rowval[p], csr.nzval[p]));
                     }
                 }
+                row_ptr.push(row_entries.len());
             }
         }
         let mut fixed: Vec<bool> = (0..n).map(|k| data.lb[k] == data.ub[k]).collect();
@@ -289,7 +295,7 @@ impl Presolved {
                 let mut n_free = 0;
                 let mut rhs = data.b_eq[r];
                 let mut size = data.b_eq[r].abs();
-                for &(c, a) in &rows[r] {
+                for &(c, a) in &row_entries[row_ptr[r]..row_ptr[r + 1]] {
                     if fixed[c] {
                         rhs -= a * x_fixed[c];
                         size = size.max((a * x_fixed[c]).abs());
@@ -342,7 +348,7 @@ impl Presolved {
                 }
             }
             for r in (0..m_eq).filter(|&r| alive[r]) {
-                for &(c, v) in &rows[r] {
+                for &(c, v) in &row_entries[row_ptr[r]..row_ptr[r + 1]] {
                     if elim_pos[c] != usize::MAX {
                         elim_a[elim_pos[c]].push((r, v));
                     }
@@ -356,12 +362,17 @@ impl Presolved {
             p_x_fixed,
             kept: (0..m_eq).filter(|&r| alive[r]).collect(),
             eliminated,
-            rows,
+            row_ptr,
+            row_entries,
             elim_p,
             elim_a,
             elim_pos,
             infeasible,
         }
+    }
+
+    fn row(&self, r: usize) -> &[(usize, f64)] {
+        &self.row_entries[self.row_ptr[r]..self.row_ptr[r + 1]]
     }
 
     /// The reduced problem (unscaled).
@@ -376,7 +387,7 @@ impl Presolved {
         let mut b = Vec::with_capacity(self.kept.len());
         for (row, &r) in self.kept.iter().enumerate() {
             let mut rhs = data.b_eq[r];
-            for &(c, v) in &self.rows[r] {
+            for &(c, v) in self.row(r) {
                 if pos[c] == usize::MAX {
                     rhs -= v * self.x_fixed[c];
                 } else {
@@ -442,7 +453,7 @@ impl Presolved {
             .collect();
         for (e, &(r, _, a)) in self.eliminated.iter().enumerate().rev() {
             y[r] = -g[e] / a;
-            for &(cc, v) in &self.rows[r] {
+            for &(cc, v) in self.row(r) {
                 let pe = self.elim_pos[cc];
                 if pe != usize::MAX {
                     g[pe] += v * y[r];
