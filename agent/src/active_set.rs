@@ -1546,13 +1546,6 @@ impl ActiveSetQp {
         (self.core.factorizations, self.core.k0_solves)
     }
 
-    fn work_done(&self) -> QpWork {
-        QpWork {
-            factorizations: self.core.factorizations.into(),
-            solves: self.core.k0_solves,
-        }
-    }
-
     /// Forget the point, the multipliers and the working set.
     fn reset(&mut self) {
         let c = &mut self.core;
@@ -1692,7 +1685,10 @@ impl QpBackend for ActiveSetQp {
     }
 
     fn work(&self) -> QpWork {
-        self.work_done()
+        QpWork {
+            factorizations: self.core.factorizations.into(),
+            solves: self.core.k0_solves,
+        }
     }
 }
 

@@ -134,7 +134,12 @@ pub struct QpWork {
 
 impl std::ops::Sub for QpWork {
     type Output = QpWork;
+    /// The work between two readings of the same backend (its counters never go back).
     fn sub(self, o: QpWork) -> QpWork {
+        debug_assert!(
+            self.factorizations >= o.factorizations && self.solves >= o.solves,
+            "work counters went back: {self:?} after {o:?}"
+        );
         QpWork {
             factorizations: self.factorizations.saturating_sub(o.factorizations),
             solves: self.solves.saturating_sub(o.solves),

@@ -57,7 +57,7 @@ fn backend_name(b: QpBackendKind) -> &'static str {
 
 /// Run `steps` steps in both modes with each of `backends`; returns a report with the
 /// per-step breakdown, the ratios, and whether each backend's two modes gave bit-identical
-/// trajectories.
+/// trajectories and did the same linear-algebra work in every step.
 pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::Result<String> {
     let base =
         std::env::temp_dir().join(format!("dyncoop-bench-{}-{}", s.name, std::process::id()));
@@ -105,9 +105,8 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
                 .collect()
         };
         let same = std::fs::read(dir.join("in-process/trajectories.csv"))?
-            == std::fs::read(dir.join("processes/trajectories.csv"))?
-            && work(&ip) == work(&mp);
-        identical.push((b, same));
+            == std::fs::read(dir.join("processes/trajectories.csv"))?;
+        identical.push((b, same, work(&ip) == work(&mp)));
         let (fi, fp) = (figures(&ip), figures(&mp));
         for (mode, f) in [("in-process", &fi), ("processes", &fp)] {
             writeln!(
@@ -148,10 +147,10 @@ pub fn compare(s: &Scenario, steps: u32, backends: &[QpBackendKind]) -> anyhow::
             p0 / p1
         )?;
     }
-    for (b, same) in identical {
+    for (b, same, same_work) in identical {
         writeln!(
             out,
-            "  {}: trajectories bit-identical and the same linear-algebra work in both modes: {same}",
+            "  {}: trajectories bit-identical in both modes: {same}; the same linear-algebra work: {same_work}",
             backend_name(b)
         )?;
     }

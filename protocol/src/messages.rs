@@ -5,7 +5,7 @@ use crate::AgentId;
 use serde::{Deserialize, Serialize};
 
 /// Version of the message layout; a peer with another version is rejected on decode.
-pub const PROTOCOL_VERSION: u16 = 4;
+pub const PROTOCOL_VERSION: u16 = 5;
 
 /// Carried by every message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -85,10 +85,6 @@ pub struct StepStats {
     /// QP backend iterations (working-set changes plus multiplier updates, or
     /// interior-point iterations).
     pub qp_iterations: u64,
-    /// KKT factorizations of the QP backend (0 for backends that do not count them).
-    pub kkt_factorizations: u64,
-    /// Back-substitutions with the KKT factors (0 for backends that do not count them).
-    pub kkt_solves: u64,
     /// Outer iterations whose constraint curvature was dropped.
     pub dropped_curvature: u32,
     /// Wall time of the agent's step, s.
@@ -104,6 +100,14 @@ pub struct StepStats {
     pub task_parameters: Vec<f64>,
     /// Messages the agent dropped since its previous actuation, per sending service.
     pub dropped: std::collections::BTreeMap<String, u64>,
+    /// KKT factorizations of the QP backend in the step's final solve (0 for backends
+    /// that do not count them). Defaulted so that recordings made before it still read.
+    #[serde(default)]
+    pub kkt_factorizations: u64,
+    /// Back-substitutions with the KKT factors in the step's final solve (0 for backends
+    /// that do not count them).
+    #[serde(default)]
+    pub kkt_solves: u64,
 }
 
 /// Agent → plant: the input to apply now (SI). (The plan it belongs to travels to the
