@@ -6,7 +6,10 @@ use anyhow::{bail, Context};
 use dyncoop_protocol::agent_name;
 use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
 use dyncoop_protocol::zenoh_link::ZenohSpec;
-use dyncoop_protocol::{now_us, AgentId, Control, Message, Payload, Scenario, TopologyCause};
+use dyncoop_protocol::{
+    now_us, AgentId, Control, DecodeError, Message, Payload, Scenario, TopologyCause,
+    PROTOCOL_VERSION,
+};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -602,11 +605,7 @@ fn ready_barrier(
             bail!("{gone} (remote) left during start-up: its Zenoh session ended; see its own log");
         }
         for (peer, _, m) in l.ep.drain() {
-            if let Ok(Message {
-                payload: Payload::Ready,
-                ..
-            }) = m
-            {
+            if expected.contains(&peer) && ready_from(&peer, &m)? {
                 ready.insert(peer);
             }
         }
@@ -627,6 +626,24 @@ fn ready_barrier(
         l.ep.wait(Duration::from_millis(100));
     }
     Ok(())
+}
+
+/// Whether a start-up message of process `peer` says it is ready. A process of another
+/// build speaks another protocol version: every message it sends is rejected, so without
+/// this it would only show as "not ready" when the deadline passes.
+fn ready_from(peer: &str, m: &Result<Message, DecodeError>) -> anyhow::Result<bool> {
+    match m {
+        Ok(Message {
+            payload: Payload::Ready,
+            ..
+        }) => Ok(true),
+        Err(DecodeError::Version { got }) => bail!(
+            "{peer} speaks protocol version {got} and this launcher {PROTOCOL_VERSION}: their \
+             binaries come from different builds (rebuild all of them: cargo build --release \
+             --workspace)"
+        ),
+        _ => Ok(false),
+    }
 }
 
 /// What one pass over the launcher's inbox brought.
@@ -973,4 +990,26 @@ fn write_whole(path: &Path, text: &str) -> std::io::Result<()> {
     let tmp = path.with_extension("json.part");
     std::fs::write(&tmp, text)?;
     std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_process_of_another_build_is_named_at_start_up_works() {
+        let other = Err(DecodeError::Version {
+            got: PROTOCOL_VERSION - 1,
+        });
+        let e = ready_from("agent-3", &other).unwrap_err().to_string();
+        assert!(
+            e.contains("agent-3")
+                && e.contains(&format!("version {}", PROTOCOL_VERSION - 1))
+                && e.contains("different builds"),
+            "{e}"
+        );
+        // Anything else that is not a Ready message only leaves the process not ready yet.
+        assert!(!ready_from("agent-3", &Err(DecodeError::BadMagic)).unwrap());
+        assert!(!ready_from("agent-3", &Err(DecodeError::Unauthenticated)).unwrap());
+    }
 }
