@@ -1541,11 +1541,6 @@ impl ActiveSetQp {
         self.warm = warm;
     }
 
-    /// Factorizations of `K₀` and solves with it since the backend was made.
-    pub fn counters(&self) -> (u32, u64) {
-        (self.core.factorizations, self.core.k0_solves)
-    }
-
     /// Forget the point, the multipliers and the working set.
     fn reset(&mut self) {
         let c = &mut self.core;

@@ -204,6 +204,11 @@ pub(crate) fn bound_scale(lb: f64, ub: f64) -> f64 {
     }
 }
 
+/// Row `r` of a flat row list ([`Presolved`]'s `row_ptr`, `row_entries`).
+fn row_of<'a>(ptr: &[usize], entries: &'a [(usize, f64)], r: usize) -> &'a [(usize, f64)] {
+    &entries[ptr[r]..ptr[r + 1]]
+}
+
 /// A presolved QP: fixed variables and singleton rows eliminated (see [`ClarabelQp`]).
 #[derive(Default, Clone)]
 pub(crate) struct Presolved {
@@ -300,7 +305,7 @@ impl Presolved {
                 let mut n_free = 0;
                 let mut rhs = data.b_eq[r];
                 let mut size = data.b_eq[r].abs();
-                for &(c, a) in &row_entries[row_ptr[r]..row_ptr[r + 1]] {
+                for &(c, a) in row_of(&row_ptr, &row_entries, r) {
                     if fixed[c] {
                         rhs -= a * x_fixed[c];
                         size = size.max((a * x_fixed[c]).abs());
@@ -353,7 +358,7 @@ impl Presolved {
                 }
             }
             for r in (0..m_eq).filter(|&r| alive[r]) {
-                for &(c, v) in &row_entries[row_ptr[r]..row_ptr[r + 1]] {
+                for &(c, v) in row_of(&row_ptr, &row_entries, r) {
                     if elim_pos[c] != usize::MAX {
                         elim_a[elim_pos[c]].push((r, v));
                     }
@@ -377,7 +382,7 @@ impl Presolved {
     }
 
     fn row(&self, r: usize) -> &[(usize, f64)] {
-        &self.row_entries[self.row_ptr[r]..self.row_ptr[r + 1]]
+        row_of(&self.row_ptr, &self.row_entries, r)
     }
 
     /// The reduced problem (unscaled).

@@ -5,7 +5,7 @@
 
 use dyncoop_agent::active_set::ActiveSetQp;
 use dyncoop_agent::kinds::satellites;
-use dyncoop_agent::qp::{kkt_errors, ClarabelQp, QpBackend, QpData, QpSolution};
+use dyncoop_agent::qp::{kkt_errors, ClarabelQp, QpBackend, QpData, QpSolution, QpWork};
 use dyncoop_agent::team::Team;
 use dyncoop_protocol::Scenario;
 use std::sync::{Arc, Mutex};
@@ -22,7 +22,7 @@ struct Stats {
     max_obj_excess: f64,
     changes: u64,
     t_fast: f64,
-    counters: (u32, u64),
+    counters: QpWork,
     t_fast_setup: f64,
     t_ref: f64,
 }
@@ -61,7 +61,7 @@ impl QpBackend for Shadow {
         let er = kkt_errors(&self.data, &r.x, &r.y_eq, 1e-6);
         let mut s = self.stats.lock().unwrap();
         s.solves += 1;
-        s.counters = self.fast.counters();
+        s.counters = self.fast.work();
         s.t_fast += t_fast;
         s.t_ref += t_ref;
         s.changes += f.iterations as u64;
@@ -215,7 +215,7 @@ fn replay_timing() {
             tq / nq as f64 * 1e6,
             nf,
             ch as f64 / nq as f64,
-            fast.counters()
+            fast.work()
         );
     }
 }
