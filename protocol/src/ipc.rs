@@ -693,8 +693,6 @@ impl ShmLink {
             Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => woken = true,
             Err(e) => tracing::warn!(error = ?e, "event wait failed"),
         }
-        // Consume everything pending so the next wait blocks again.
-        let _ = self.listener.try_wait(|_| woken = true);
         woken
     }
 }
