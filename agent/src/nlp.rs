@@ -354,14 +354,12 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
         let mut h_constraints = Triplets::new(n, n);
         let multipliers_zero = lambda.iter().chain(nu).all(|&l| l == 0.0);
         let nz = NX + NU;
+        // Per block: ∂F/∂(argument a) and the curvature of each argument pair.
+        let mut dcol = vec![[0.0; NX]; nz];
+        let mut hess = vec![0.0; nz * (nz + 1) / 2];
         for (bi, b) in self.dyn_blocks.iter().enumerate() {
             let (x, u) = self.block_input(b, z);
             let row0 = NX * bi;
-            let next = self.model.step(&x, &u);
-            for k in 0..NX {
-                c.push(z[b.x_out + k] - next[k] - b.offset[k]);
-                jac.push(row0 + k, b.x_out + k, 1.0);
-            }
             // Columns of the block's free arguments: the state (if a variable), then u.
             let cols: Vec<(usize, usize)> = (0..nz)
                 .filter_map(|a| match (a < NX, b.x_in) {
@@ -370,31 +368,52 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
                     (false, _) => Some((a, b.u + a - NX)),
                 })
                 .collect();
-            // Forward-mode AD, one direction per argument: exact Jacobian of F.
-            for &(a, col) in &cols {
-                let (xd, ud) = seeded_dual(&x, &u, a);
-                let d = self.model.step(&xd, &ud);
-                for k in 0..NX {
-                    jac.push(row0 + k, col, -d[k].eps);
-                }
-            }
-            // Second directional derivatives of φ = −λ_bᵀF (the block's residual curvature).
+            // Second directional derivatives of φ = −λ_bᵀF (the block's residual curvature),
+            // with zero multipliers (t = 0) zero, and so outside the model's nonlinear
+            // arguments (most of the quadrotors' pairs, all of the double integrator's).
+            // A pass seeded on (a, a) also carries F and ∂F/∂a, so those are taken from it
+            // and only the other arguments need a pass of their own.
             let lam = &lambda[row0..row0 + NX];
-            for (ia, &(a, ca)) in cols.iter().enumerate() {
-                for &(bb, cb) in &cols[ia..] {
-                    // With zero multipliers (t = 0) the curvature is zero, and so it is
-                    // outside the model's nonlinear arguments: skip the AD pass (most of
-                    // the quadrotors' passes, all of the double integrator's).
-                    let curved = M::nonlinear_arg(a) && M::nonlinear_arg(bb);
-                    let val: f64 = if multipliers_zero || !curved {
-                        0.0
-                    } else {
+            let curved = |a: usize| !multipliers_zero && M::nonlinear_arg(a);
+            let mut next: Option<SVector<f64, NX>> = None;
+            hess.fill(0.0);
+            let mut h = 0;
+            for (ia, &(a, _)) in cols.iter().enumerate() {
+                for &(bb, _) in &cols[ia..] {
+                    if curved(a) && curved(bb) {
                         let (xh, uh) = seeded_hyper(&x, &u, a, bb);
                         let d = self.model.step(&xh, &uh);
-                        -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>()
-                    };
-                    // Pattern is kept even when zero so the QP structure stays fixed.
-                    h_constraints.push_sym_upper(ca, cb, val);
+                        hess[h] = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
+                        if a == bb {
+                            dcol[a] = std::array::from_fn(|k| d[k].eps1);
+                            next.get_or_insert_with(|| SVector::from_fn(|k, _| d[k].re));
+                        }
+                    }
+                    h += 1;
+                }
+            }
+            // Forward-mode AD, one direction per remaining argument: exact Jacobian of F.
+            for &(a, _) in cols.iter().filter(|&&(a, _)| !curved(a)) {
+                let (xd, ud) = seeded_dual(&x, &u, a);
+                let d = self.model.step(&xd, &ud);
+                dcol[a] = std::array::from_fn(|k| d[k].eps);
+            }
+            let next = next.unwrap_or_else(|| self.model.step(&x, &u));
+            for k in 0..NX {
+                c.push(z[b.x_out + k] - next[k] - b.offset[k]);
+                jac.push(row0 + k, b.x_out + k, 1.0);
+            }
+            for &(a, col) in &cols {
+                for k in 0..NX {
+                    jac.push(row0 + k, col, -dcol[a][k]);
+                }
+            }
+            // Pattern is kept even when zero so the QP structure stays fixed.
+            let mut h = 0;
+            for (ia, &(_, ca)) in cols.iter().enumerate() {
+                for &(_, cb) in &cols[ia..] {
+                    h_constraints.push_sym_upper(ca, cb, hess[h]);
+                    h += 1;
                 }
             }
         }
@@ -468,4 +487,159 @@ fn seeded_hyper<const NX: usize, const NU: usize>(
         SVector::from_fn(|k, _| seed(k, x[k])),
         SVector::from_fn(|k, _| seed(k + NX, u[k])),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyncoop_dynamics::{Integrator, Satellite, Scaling};
+    use nalgebra::SMatrix;
+    use num_dual::{hessian, jacobian, Dual2SVec64, DualSVec64};
+
+    /// Two satellite blocks: `x1 = F(x0, u0)` from a fixed state, `x2 = F(x1, u1)`, with
+    /// `z = [x1, u0, x2, u1]` in internal units.
+    fn two_blocks() -> (Nlp<Satellite, 4, 2>, Vec<f64>) {
+        let sat = Satellite::default();
+        let r0 = sat.circular_radius(47.0 * 120.0);
+        let scaling = Scaling {
+            x_offset: [r0, 0.0, 0.0, 0.0],
+            x_scale: [1e3, 1.0, 1.0, 1e-6],
+            u_scale: [0.1, 0.1],
+        };
+        let model = Sampled {
+            model: sat,
+            h: 120.0,
+            integrator: Integrator::Rk4,
+            substeps: 1,
+            scaling,
+        };
+        let x0 = scaling.state_from_si(&SVector::from([r0 + 500.0, 0.3, 0.1, 1.1141e-3]));
+        let z = vec![
+            0.6, 0.43, -0.2, 1114.3, 0.5, -1.2, 0.9, 0.56, 0.3, 1113.8, -0.7, 2.0,
+        ];
+        let n = z.len();
+        let block = |x_in, u, x_out| DynBlock {
+            x_in,
+            u,
+            x_out,
+            offset: [0.0; 4],
+        };
+        let nlp = Nlp {
+            n,
+            model,
+            dyn_blocks: vec![
+                block(StateSource::Fixed(x0), 4, 0),
+                block(StateSource::Var(0), 10, 6),
+            ],
+            lin_rows: Vec::new(),
+            ineq_rows: Vec::new(),
+            lb: vec![f64::NEG_INFINITY; n],
+            ub: vec![f64::INFINITY; n],
+            terms: Vec::new(),
+        };
+        (nlp, z)
+    }
+
+    fn dense(t: &Triplets, symmetric: bool) -> Vec<Vec<f64>> {
+        let mut d = vec![vec![0.0; t.cols]; t.rows];
+        for k in 0..t.v.len() {
+            d[t.i[k]][t.j[k]] += t.v[k];
+            if symmetric && t.i[k] != t.j[k] {
+                d[t.j[k]][t.i[k]] += t.v[k];
+            }
+        }
+        d
+    }
+
+    fn max_abs(m: &[Vec<f64>]) -> f64 {
+        m.iter().flatten().fold(0.0, |a, v| a.max(v.abs()))
+    }
+
+    /// The equality Jacobian and the multiplier-weighted curvature of the dynamics, against
+    /// num-dual's own `jacobian` and `hessian` of one sampling step (other seeding, other
+    /// number types), with multipliers and without. Both compute the same derivatives in
+    /// a different order of operations, so they agree to rounding: 1e-12 of the largest
+    /// entry (a wrong seed or a missed pass is wrong by O(1)).
+    #[test]
+    fn linearization_matches_independent_derivatives_works() {
+        let (nlp, z) = two_blocks();
+        let lambda = [0.3, -1.1, 0.7, 2.5e-3, -0.4, 0.9, 1.3, -2.0e-3];
+        // (argument-vector builder, columns of the block's arguments in z).
+        let args = |b: usize| -> (SVector<f64, 6>, Vec<Option<usize>>) {
+            let blk = &nlp.dyn_blocks[b];
+            let (x, u) = nlp.block_input(blk, &z);
+            let cols = (0..6)
+                .map(|a| match (a < 4, blk.x_in) {
+                    (true, StateSource::Var(i)) => Some(i + a),
+                    (true, StateSource::Fixed(_)) => None,
+                    (false, _) => Some(blk.u + a - 4),
+                })
+                .collect();
+            (
+                SVector::from_fn(|a, _| if a < 4 { x[a] } else { u[a - 4] }),
+                cols,
+            )
+        };
+        let step_of = |v: &SVector<DualSVec64<6>, 6>| {
+            let x = SVector::from_fn(|k, _| v[k]);
+            let u = SVector::from_fn(|k, _| v[4 + k]);
+            nlp.model.step(&x, &u)
+        };
+        for lam in [&lambda[..], &[0.0; 8][..]] {
+            let lin = nlp.linearize(&z, lam, &[]);
+            assert_eq!(lin.multipliers_zero, lam.iter().all(|&l| l == 0.0));
+            let jac = dense(&lin.jac, false);
+            let hc = dense(&lin.h_constraints, true);
+            let mut want_jac = vec![vec![0.0; nlp.n]; 8];
+            let mut want_h = vec![vec![0.0; nlp.n]; nlp.n];
+            for b in 0..2 {
+                let (v, cols) = args(b);
+                let (f, j): (SVector<f64, 4>, SMatrix<f64, 4, 6>) = jacobian(|v| step_of(&v), &v);
+                let blk = &nlp.dyn_blocks[b];
+                for k in 0..4 {
+                    assert!(
+                        (lin.c[4 * b + k] - (z[blk.x_out + k] - f[k])).abs()
+                            <= 1e-12 * f[k].abs().max(1.0)
+                    );
+                    want_jac[4 * b + k][blk.x_out + k] = 1.0;
+                    for (a, c) in cols.iter().enumerate() {
+                        if let Some(c) = c {
+                            want_jac[4 * b + k][*c] -= j[(k, a)];
+                        }
+                    }
+                }
+                let l = SVector::<f64, 4>::from_fn(|k, _| lam[4 * b + k]);
+                let (_, _, h) = hessian(
+                    |v: SVector<Dual2SVec64<6>, 6>| {
+                        let x = SVector::from_fn(|k, _| v[k]);
+                        let u = SVector::from_fn(|k, _| v[4 + k]);
+                        let f = nlp.model.step(&x, &u);
+                        -(0..4).fold(Dual2SVec64::from_re(0.0), |s, k| s + f[k] * l[k])
+                    },
+                    &v,
+                );
+                for (a, ca) in cols.iter().enumerate() {
+                    for (bb, cb) in cols.iter().enumerate() {
+                        if let (Some(ca), Some(cb)) = (ca, cb) {
+                            want_h[*ca][*cb] += h[(a, bb)];
+                        }
+                    }
+                }
+            }
+            for (got, want, what) in [(&jac, &want_jac, "Jacobian"), (&hc, &want_h, "curvature")] {
+                let tol = 1e-12 * max_abs(want).max(1e-300);
+                for (i, (g, w)) in got.iter().zip(want.iter()).enumerate() {
+                    for (k, (g, w)) in g.iter().zip(w).enumerate() {
+                        assert!(
+                            (g - w).abs() <= tol,
+                            "{what} ({i},{k}): {g} vs {w} (λ = {lam:?})"
+                        );
+                    }
+                }
+            }
+            if lin.multipliers_zero {
+                assert_eq!(max_abs(&hc), 0.0);
+            }
+        }
+    }
 }

@@ -11,6 +11,11 @@
 //!   step, free of the scheduling of five agents on two cores. Step 0 (cold) is replayed
 //!   untimed first, so the penalty and working set are those of the run.
 //!
+//! - `outer_iteration/*`: what each outer (SQP) iteration does before its QPs, for the
+//!   same agent with non-zero equality multipliers (so the constraint curvature is
+//!   computed): the linearization, and the whole QP construction (linearization,
+//!   convexification, assembly).
+//!
 //! `cargo bench -p dyncoop-launcher`; the full step takes ~10 s a sample, so it runs ten.
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
@@ -104,6 +109,35 @@ fn local_qp(c: &mut Criterion) {
     g.finish();
 }
 
+fn outer_iteration(c: &mut Criterion) {
+    let s = scenario("satellites.toml");
+    let (team, x0) = team(&s);
+    let agent = &team.solvers[2];
+    let nlp = agent.nlp(0, &x0[2]);
+    let w = synced_candidates(&team.solvers, &x0).swap_remove(2);
+    // Multipliers of the size the run's QPs return (internal units), none of them zero.
+    let lambda: Vec<f64> = (0..nlp.m_eq())
+        .map(|k| 0.1 * ((k * 7919 % 13) as f64 - 6.5))
+        .collect();
+    let mut g = c.benchmark_group("outer_iteration");
+    g.bench_function("linearize", |b| b.iter(|| nlp.linearize(&w, &lambda, &[])));
+    let mut convexifier = Convexifier::default();
+    g.bench_function("outer_qp", |b| {
+        b.iter(|| {
+            outer_qp(
+                &nlp,
+                &w,
+                &lambda,
+                &[],
+                &mut convexifier,
+                s.mpc.admm_penalty,
+                true,
+            )
+        })
+    });
+    g.finish();
+}
+
 /// A different linear term for each iteration, as ADMM's multipliers move.
 fn perturb(q: &mut [f64], base: &[f64], k: usize) {
     for (i, v) in q.iter_mut().enumerate() {
@@ -158,5 +192,5 @@ fn qp_replay(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, local_qp, mpc_step, qp_replay);
+criterion_group!(benches, local_qp, outer_iteration, mpc_step, qp_replay);
 criterion_main!(benches);

@@ -245,10 +245,14 @@ fn quadrotors_short_in_process_works() {
 
 /// Restructuring must not change a number: the first five in-process steps of the short
 /// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
-/// (last regenerated when the convexifier's `λ_min` search moved from bisection to
-/// inertia-certified inverse iteration: the same `λ_min` to within its 1e-12 tolerance,
-/// which moved the middle satellite's thrust by up to 9.3e-4 N of its ±0.237 N, where its
-/// cost is flat, and the other scenarios' numbers by at most 2.4e-12). A change meant to alter the numbers regenerates them with
+/// (last regenerated when the linearization took each curved argument's Jacobian column
+/// from its hyper-dual pass instead of a dual pass of its own: the same derivative,
+/// rounded differently in divisions, 1e-16 relative. That moved the middle satellites'
+/// thrust by up to 1.3e-4 N of its ±0.237 N, where their cost is flat, and the
+/// quadrotors' numbers by at most 3.3e-14; the narrow path is unchanged. Before that, when
+/// the convexifier's `λ_min` search moved from bisection to inertia-certified inverse
+/// iteration, the middle satellite's thrust moved by up to 9.3e-4 N.) A change meant to
+/// alter the numbers regenerates them with
 /// `launcher run scenarios/<name>.toml --in-process --steps 5` and says why.
 #[test]
 fn short_scenarios_match_their_golden_trajectories_works() {
