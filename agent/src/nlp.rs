@@ -371,11 +371,12 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             // Second directional derivatives of φ = −λ_bᵀF (the block's residual curvature),
             // with zero multipliers (t = 0) zero, and so outside the model's nonlinear
             // arguments (most of the quadrotors' pairs, all of the double integrator's).
-            // A pass seeded on (a, a) also carries F and ∂F/∂a, so those are taken from it
-            // and only the other arguments need a pass of their own.
+            // A pass seeded on (a, a) also carries ∂F/∂a, so only the other arguments need
+            // a dual pass of their own. F itself comes from a plain pass: the dual numbers'
+            // real part divides as a·(1/b), and the residual must be the model's own value,
+            // the one the plant integrates.
             let lam = &lambda[row0..row0 + NX];
             let curved = |a: usize| !multipliers_zero && M::nonlinear_arg(a);
-            let mut next: Option<SVector<f64, NX>> = None;
             hess.fill(0.0);
             let mut h = 0;
             for (ia, &(a, _)) in cols.iter().enumerate() {
@@ -386,7 +387,6 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
                         hess[h] = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
                         if a == bb {
                             dcol[a] = std::array::from_fn(|k| d[k].eps1);
-                            next.get_or_insert_with(|| SVector::from_fn(|k, _| d[k].re));
                         }
                     }
                     h += 1;
@@ -398,7 +398,7 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
                 let d = self.model.step(&xd, &ud);
                 dcol[a] = std::array::from_fn(|k| d[k].eps);
             }
-            let next = next.unwrap_or_else(|| self.model.step(&x, &u));
+            let next = self.model.step(&x, &u);
             for k in 0..NX {
                 c.push(z[b.x_out + k] - next[k] - b.offset[k]);
                 jac.push(row0 + k, b.x_out + k, 1.0);
@@ -558,8 +558,11 @@ mod tests {
     /// The equality Jacobian and the multiplier-weighted curvature of the dynamics, against
     /// num-dual's own `jacobian` and `hessian` of one sampling step (other seeding, other
     /// number types), with multipliers and without. Both compute the same derivatives in
-    /// a different order of operations, so they agree to rounding: 1e-12 of the largest
-    /// entry (a wrong seed or a missed pass is wrong by O(1)).
+    /// a different order of operations, so they agree to rounding: each entry to 1e-10 of
+    /// itself plus 1e-14 of the largest (the curvature's entries span many orders of
+    /// magnitude in these units, so a wrong seed among the small ones must not hide under
+    /// the large ones). The residual is the model's own f64 value, bit for bit, and the
+    /// triplet pattern is the same with and without multipliers (the QP caches it).
     #[test]
     fn linearization_matches_independent_derivatives_works() {
         let (nlp, z) = two_blocks();
@@ -585,8 +588,13 @@ mod tests {
             let u = SVector::from_fn(|k, _| v[4 + k]);
             nlp.model.step(&x, &u)
         };
+        let mut patterns = Vec::new();
         for lam in [&lambda[..], &[0.0; 8][..]] {
             let lin = nlp.linearize(&z, lam, &[]);
+            patterns.push((
+                (lin.jac.i.clone(), lin.jac.j.clone()),
+                (lin.h_constraints.i.clone(), lin.h_constraints.j.clone()),
+            ));
             assert_eq!(lin.multipliers_zero, lam.iter().all(|&l| l == 0.0));
             let jac = dense(&lin.jac, false);
             let hc = dense(&lin.h_constraints, true);
@@ -594,13 +602,12 @@ mod tests {
             let mut want_h = vec![vec![0.0; nlp.n]; nlp.n];
             for b in 0..2 {
                 let (v, cols) = args(b);
-                let (f, j): (SVector<f64, 4>, SMatrix<f64, 4, 6>) = jacobian(|v| step_of(&v), &v);
+                let (_, j): (SVector<f64, 4>, SMatrix<f64, 4, 6>) = jacobian(|v| step_of(&v), &v);
                 let blk = &nlp.dyn_blocks[b];
+                let (x, u) = nlp.block_input(blk, &z);
+                let f = nlp.model.step(&x, &u);
                 for k in 0..4 {
-                    assert!(
-                        (lin.c[4 * b + k] - (z[blk.x_out + k] - f[k])).abs()
-                            <= 1e-12 * f[k].abs().max(1.0)
-                    );
+                    assert_eq!(lin.c[4 * b + k], z[blk.x_out + k] - f[k]);
                     want_jac[4 * b + k][blk.x_out + k] = 1.0;
                     for (a, c) in cols.iter().enumerate() {
                         if let Some(c) = c {
@@ -627,9 +634,10 @@ mod tests {
                 }
             }
             for (got, want, what) in [(&jac, &want_jac, "Jacobian"), (&hc, &want_h, "curvature")] {
-                let tol = 1e-12 * max_abs(want).max(1e-300);
+                let floor = 1e-14 * max_abs(want);
                 for (i, (g, w)) in got.iter().zip(want.iter()).enumerate() {
                     for (k, (g, w)) in g.iter().zip(w).enumerate() {
+                        let tol = 1e-10 * w.abs() + floor;
                         assert!(
                             (g - w).abs() <= tol,
                             "{what} ({i},{k}): {g} vs {w} (λ = {lam:?})"
@@ -641,5 +649,9 @@ mod tests {
                 assert_eq!(max_abs(&hc), 0.0);
             }
         }
+        assert!(
+            patterns[0] == patterns[1],
+            "the pattern depends on the multipliers"
+        );
     }
 }

@@ -247,9 +247,9 @@ fn quadrotors_short_in_process_works() {
 /// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
 /// (last regenerated when the linearization took each curved argument's Jacobian column
 /// from its hyper-dual pass instead of a dual pass of its own: the same derivative,
-/// rounded differently in divisions, 1e-16 relative. That moved the middle satellites'
-/// thrust by up to 1.3e-4 N of its ±0.237 N, where their cost is flat, and the
-/// quadrotors' numbers by at most 3.3e-14; the narrow path is unchanged. Before that, when
+/// rounded differently in divisions, 1e-16 relative; the residuals are unchanged. That
+/// moved the middle satellites' thrust by up to 1.3e-4 N of its ±0.237 N, where their
+/// cost is flat; the quadrotors and the narrow path are unchanged. Before that, when
 /// the convexifier's `λ_min` search moved from bisection to inertia-certified inverse
 /// iteration, the middle satellite's thrust moved by up to 9.3e-4 N.) A change meant to
 /// alter the numbers regenerates them with
