@@ -354,20 +354,19 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
         let mut h_constraints = Triplets::new(n, n);
         let multipliers_zero = lambda.iter().chain(nu).all(|&l| l == 0.0);
         let nz = NX + NU;
-        // Per block: ∂F/∂(argument a) and the curvature of each argument pair.
+        // Per block: its free arguments with their columns, and ∂F/∂(argument a).
+        let mut cols: Vec<(usize, usize)> = Vec::with_capacity(nz);
         let mut dcol = vec![[0.0; NX]; nz];
-        let mut hess = vec![0.0; nz * (nz + 1) / 2];
         for (bi, b) in self.dyn_blocks.iter().enumerate() {
             let (x, u) = self.block_input(b, z);
             let row0 = NX * bi;
             // Columns of the block's free arguments: the state (if a variable), then u.
-            let cols: Vec<(usize, usize)> = (0..nz)
-                .filter_map(|a| match (a < NX, b.x_in) {
-                    (true, StateSource::Var(i)) => Some((a, i + a)),
-                    (true, StateSource::Fixed(_)) => None,
-                    (false, _) => Some((a, b.u + a - NX)),
-                })
-                .collect();
+            cols.clear();
+            cols.extend((0..nz).filter_map(|a| match (a < NX, b.x_in) {
+                (true, StateSource::Var(i)) => Some((a, i + a)),
+                (true, StateSource::Fixed(_)) => None,
+                (false, _) => Some((a, b.u + a - NX)),
+            }));
             // Second directional derivatives of φ = −λ_bᵀF (the block's residual curvature),
             // with zero multipliers (t = 0) zero, and so outside the model's nonlinear
             // arguments (most of the quadrotors' pairs, all of the double integrator's).
@@ -377,19 +376,19 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             // the one the plant integrates.
             let lam = &lambda[row0..row0 + NX];
             let curved = |a: usize| !multipliers_zero && M::nonlinear_arg(a);
-            hess.fill(0.0);
-            let mut h = 0;
-            for (ia, &(a, _)) in cols.iter().enumerate() {
-                for &(bb, _) in &cols[ia..] {
+            for (ia, &(a, ca)) in cols.iter().enumerate() {
+                for &(bb, cb) in &cols[ia..] {
+                    let mut val = 0.0;
                     if curved(a) && curved(bb) {
                         let (xh, uh) = seeded_hyper(&x, &u, a, bb);
                         let d = self.model.step(&xh, &uh);
-                        hess[h] = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
+                        val = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
                         if a == bb {
                             dcol[a] = std::array::from_fn(|k| d[k].eps1);
                         }
                     }
-                    h += 1;
+                    // Pattern is kept even when zero so the QP structure stays fixed.
+                    h_constraints.push_sym_upper(ca, cb, val);
                 }
             }
             // Forward-mode AD, one direction per remaining argument: exact Jacobian of F.
@@ -406,14 +405,6 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             for &(a, col) in &cols {
                 for k in 0..NX {
                     jac.push(row0 + k, col, -dcol[a][k]);
-                }
-            }
-            // Pattern is kept even when zero so the QP structure stays fixed.
-            let mut h = 0;
-            for (ia, &(_, ca)) in cols.iter().enumerate() {
-                for &(_, cb) in &cols[ia..] {
-                    h_constraints.push_sym_upper(ca, cb, hess[h]);
-                    h += 1;
                 }
             }
         }
