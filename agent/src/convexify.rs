@@ -47,6 +47,11 @@ impl Convexifier {
     /// Apply the rule to `h_cost + h_constraints`; returns the upper triangle of the
     /// convexified Hessian (pattern: union of both, plus the full diagonal). Without
     /// `allow_drop` the constraint curvature is always kept (only the shift applies).
+    ///
+    /// `h_constraints` may be incomplete, its diagonal exact and other entries still to be
+    /// computed ([`crate::nlp::Nlp::linearize_deferred`]): `complete` fills them into its
+    /// values, and is called only when the rule needs them, i.e. unless a diagonal entry
+    /// of the Lagrangian Hessian already shows the curvature below −1.
     pub fn convexify(
         &mut self,
         n: usize,
@@ -54,6 +59,7 @@ impl Convexifier {
         h_constraints: &Triplets,
         constraints_zero: bool,
         allow_drop: bool,
+        complete: impl FnOnce(&mut [f64]),
     ) -> (Triplets, ConvexifyInfo) {
         // The result's layout: the cost Hessian, the constraint curvature (kept as zeros
         // when dropped, so the QP's pattern never changes), then the diagonal the shift
@@ -70,8 +76,14 @@ impl Convexifier {
             h.push(k, k, 0.0);
         }
         // Both inertia questions about the Lagrangian (curvature below −1? λ_min below
-        // 1e−8?) are asked of one factorization pattern, loaded once.
-        let keep_curvature = !constraints_zero && {
+        // 1e−8?) are asked of one factorization pattern, loaded once. But `λ_min ≤ H_kk`:
+        // a diagonal entry at most −1 decides the first question without the off-diagonal
+        // curvature and without loading the factorization. It is the test the inertia
+        // check starts with ([`ShiftedInertia::is_pd`]), on the same sums.
+        let dropped_by_diagonal =
+            !constraints_zero && allow_drop && diagonal_rules_out_pd(&h, n, -DROP_CURVATURE_BELOW);
+        let keep_curvature = !constraints_zero && !dropped_by_diagonal && {
+            complete(&mut h.v[n_cost..n_lag]);
             self.inertia.load_with_diagonal(&h);
             !allow_drop || self.inertia.is_pd(-DROP_CURVATURE_BELOW)
         };
@@ -114,6 +126,28 @@ impl Convexifier {
             },
         )
     }
+}
+
+/// Whether a diagonal entry of `H + σI` is not positive (or NaN), `H`'s duplicates summed
+/// in the order, and so with the rounding, of [`CscCache::values_into`]: then `H + σI` is
+/// not positive definite, and [`ShiftedInertia::is_pd`] says so on the same sums.
+fn diagonal_rules_out_pd(h: &Triplets, n: usize, sigma: f64) -> bool {
+    let mut d = vec![0.0; n];
+    let mut seen = vec![false; n];
+    for k in 0..h.v.len() {
+        let i = h.i[k];
+        if i == h.j[k] {
+            if seen[i] {
+                d[i] += h.v[k];
+            } else {
+                (d[i], seen[i]) = (h.v[k], true);
+            }
+        }
+    }
+    d.iter().any(|&v| {
+        let shifted = v + sigma;
+        shifted <= 0.0 || shifted.is_nan()
+    })
 }
 
 fn fingerprint(t: &Triplets) -> u64 {
@@ -503,9 +537,53 @@ mod tests {
             } else {
                 base
             };
-            let (h, info) = Convexifier::default().convexify(n, &cost, &cons, false, true);
+            let (h, info) = Convexifier::default().convexify(n, &cost, &cons, false, true, |_| {});
             assert_eq!(info.dropped_curvature, drop);
             assert!((dense(&h) - expected).abs().max() < 1e-9);
+        }
+    }
+
+    /// With the off-diagonal curvature left out (NaN here, so a value read before it is
+    /// filled would show), the result is the complete curvature's bit for bit, and the
+    /// curvature is completed exactly when no diagonal entry decides the drop.
+    #[test]
+    fn deferred_curvature_is_completed_only_when_needed_works() {
+        let n = 12;
+        let mut cost = Triplets::new(n, n);
+        (0..n).for_each(|i| cost.push(i, i, 1.0));
+        let band = |diag: f64, off: f64, low: Option<usize>| {
+            let mut t = Triplets::new(n, n);
+            for i in 0..n {
+                t.push(i, i, if Some(i) == low { -3.0 } else { diag });
+                if i + 1 < n {
+                    t.push(i, i + 1, off);
+                }
+            }
+            t
+        };
+        // (curvature, whether the diagonal decides, whether the curvature is dropped)
+        for (cons, by_diagonal, drop) in [
+            (band(0.5, 0.2, Some(4)), true, true),
+            (band(0.5, 2.0, None), false, true),
+            (band(0.5, 0.2, None), false, false),
+        ] {
+            let off: Vec<usize> = (0..cons.v.len())
+                .filter(|&k| cons.i[k] != cons.j[k])
+                .collect();
+            let mut incomplete = cons.clone();
+            off.iter().for_each(|&k| incomplete.v[k] = f64::NAN);
+            let mut called = false;
+            let (h, info) =
+                Convexifier::default().convexify(n, &cost, &incomplete, false, true, |v| {
+                    called = true;
+                    off.iter().for_each(|&k| v[k] = cons.v[k]);
+                });
+            let (want, want_info) =
+                Convexifier::default().convexify(n, &cost, &cons, false, true, |_| {});
+            assert_eq!(called, !by_diagonal);
+            assert_eq!((info, want_info.dropped_curvature), (want_info, drop));
+            let bits = |t: &Triplets| t.v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!((&h.i, &h.j, bits(&h)), (&want.i, &want.j, bits(&want)));
         }
     }
 }

@@ -309,6 +309,19 @@ pub struct Linearization {
     pub h_constraints: Triplets,
     /// Whether all multipliers were zero (then `h_constraints` is zero).
     pub multipliers_zero: bool,
+    /// Entries of `h_constraints` left at zero by [`Nlp::linearize_deferred`], for
+    /// [`Nlp::fill_curvature`]; empty after [`Nlp::linearize`].
+    pub pending: Vec<PendingPair>,
+}
+
+/// An off-diagonal entry of one dynamics block's curvature that has not been computed:
+/// which triplet of `h_constraints` it is, and for which block and argument pair.
+#[derive(Debug, Clone, Copy)]
+pub struct PendingPair {
+    entry: usize,
+    block: usize,
+    a: usize,
+    b: usize,
 }
 
 impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
@@ -347,11 +360,59 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
     /// Linearize at `z` with equality multipliers `lambda` and inequality multipliers `nu`
     /// (convention: Lagrangian `f + λᵀc + νᵀg`, the QP backends' sign).
     pub fn linearize(&self, z: &[f64], lambda: &[f64], nu: &[f64]) -> Linearization {
+        self.linearize_with(z, lambda, nu, false)
+    }
+
+    /// [`Nlp::linearize`] without the off-diagonal curvature of the dynamics blocks: those
+    /// entries are zero and listed in `pending`. They are most of the linearization's
+    /// work (a hyper-dual pass per pair of curved arguments), and the convexification
+    /// usually drops the curvature on its diagonal alone (every outer iteration of the
+    /// satellites but a few), so they are computed only when it asks
+    /// ([`Nlp::fill_curvature`]). The rest is [`Nlp::linearize`]'s, bit for bit.
+    pub fn linearize_deferred(&self, z: &[f64], lambda: &[f64], nu: &[f64]) -> Linearization {
+        self.linearize_with(z, lambda, nu, true)
+    }
+
+    /// Write the curvature entries `pending` (of a [`Nlp::linearize_deferred`] at the same
+    /// `z` and `lambda`) into `values`, the values of its `h_constraints`: then they are
+    /// what [`Nlp::linearize`] computes, bit for bit.
+    pub fn fill_curvature(
+        &self,
+        z: &[f64],
+        lambda: &[f64],
+        pending: &[PendingPair],
+        values: &mut [f64],
+    ) {
+        for p in pending {
+            let b = &self.dyn_blocks[p.block];
+            let (x, u) = self.block_input(b, z);
+            let lam = &lambda[NX * p.block..][..NX];
+            values[p.entry] = self.curvature_pass(&x, &u, lam, p.a, p.b).0;
+        }
+    }
+
+    /// `∂²(−λ_bᵀF)/∂a∂b` of one block, and the pass's first-order part in `a`.
+    fn curvature_pass(
+        &self,
+        x: &SVector<f64, NX>,
+        u: &SVector<f64, NU>,
+        lam: &[f64],
+        a: usize,
+        b: usize,
+    ) -> (f64, [f64; NX]) {
+        let (xh, uh) = seeded_hyper(x, u, a, b);
+        let d = self.model.step(&xh, &uh);
+        let val = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
+        (val, std::array::from_fn(|k| d[k].eps1))
+    }
+
+    fn linearize_with(&self, z: &[f64], lambda: &[f64], nu: &[f64], defer: bool) -> Linearization {
         let n = self.n;
         let m = self.m_eq();
         let mut c = Vec::with_capacity(m);
         let mut jac = Triplets::new(m, n);
         let mut h_constraints = Triplets::new(n, n);
+        let mut pending = Vec::new();
         let multipliers_zero = lambda.iter().chain(nu).all(|&l| l == 0.0);
         let nz = NX + NU;
         // Per block: its free arguments with their columns, and ∂F/∂(argument a).
@@ -380,11 +441,17 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
                 for &(bb, cb) in &cols[ia..] {
                     let mut val = 0.0;
                     if curved(a) && curved(bb) {
-                        let (xh, uh) = seeded_hyper(&x, &u, a, bb);
-                        let d = self.model.step(&xh, &uh);
-                        val = -(0..NX).map(|k| lam[k] * d[k].eps1eps2).sum::<f64>();
                         if a == bb {
-                            dcol[a] = std::array::from_fn(|k| d[k].eps1);
+                            (val, dcol[a]) = self.curvature_pass(&x, &u, lam, a, a);
+                        } else if defer {
+                            pending.push(PendingPair {
+                                entry: h_constraints.v.len(),
+                                block: bi,
+                                a,
+                                b: bb,
+                            });
+                        } else {
+                            val = self.curvature_pass(&x, &u, lam, a, bb).0;
                         }
                     }
                     // Pattern is kept even when zero so the QP structure stays fixed.
@@ -446,6 +513,7 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
             h_cost,
             h_constraints,
             multipliers_zero,
+            pending,
         }
     }
 }
@@ -644,5 +712,43 @@ mod tests {
             patterns[0] == patterns[1],
             "the pattern depends on the multipliers"
         );
+    }
+
+    /// The deferred linearization is the complete one with exactly the off-diagonal
+    /// curvature of the blocks left at zero, and filling it in gives the complete one bit
+    /// for bit; with zero multipliers nothing is deferred.
+    #[test]
+    fn deferred_curvature_fills_to_the_complete_linearization_works() {
+        let (nlp, z) = two_blocks();
+        let lambda = [0.3, -1.1, 0.7, 2.5e-3, -0.4, 0.9, 1.3, -2.0e-3];
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let full = nlp.linearize(&z, &lambda, &[]);
+        let mut lazy = nlp.linearize_deferred(&z, &lambda, &[]);
+        assert!(full.pending.is_empty());
+        assert_eq!(bits(&lazy.c), bits(&full.c));
+        assert_eq!((&lazy.jac.i, &lazy.jac.j), (&full.jac.i, &full.jac.j));
+        assert_eq!(bits(&lazy.jac.v), bits(&full.jac.v));
+        let h = &lazy.h_constraints;
+        assert_eq!((&h.i, &h.j), (&full.h_constraints.i, &full.h_constraints.j));
+        let off: Vec<usize> = (0..h.v.len()).filter(|&k| h.i[k] != h.j[k]).collect();
+        // Block 0 has the two thrusts as curved arguments, block 1 also three of its state.
+        let mut entries: Vec<usize> = lazy.pending.iter().map(|p| p.entry).collect();
+        entries.sort_unstable();
+        assert_eq!(entries.len(), 1 + 10);
+        for k in 0..h.v.len() {
+            if entries.binary_search(&k).is_ok() {
+                assert_eq!(h.v[k], 0.0);
+                assert!(off.contains(&k), "entry {k} is on the diagonal");
+            } else {
+                assert_eq!(h.v[k].to_bits(), full.h_constraints.v[k].to_bits());
+            }
+        }
+        assert!(off.iter().any(|&k| full.h_constraints.v[k] != 0.0));
+        nlp.fill_curvature(&z, &lambda, &lazy.pending, &mut lazy.h_constraints.v);
+        assert_eq!(bits(&lazy.h_constraints.v), bits(&full.h_constraints.v));
+        assert!(nlp
+            .linearize_deferred(&z, &[0.0; 8], &[])
+            .pending
+            .is_empty());
     }
 }
