@@ -982,17 +982,13 @@ impl Core {
 
     /// Clip the free variables into their bounds (they may sit outside by up to the primal
     /// tolerance) and put the fixed ones on theirs.
-    fn clip(&mut self) -> bool {
-        let mut moved = false;
+    fn clip(&mut self) {
         for k in 0..self.n {
-            let v = match self.st[k] {
+            self.x[k] = match self.st[k] {
                 FREE => self.x[k].clamp(self.lb[k], self.ub[k]),
                 side => self.bound(k, side),
             };
-            moved |= v != self.x[k];
-            self.x[k] = v;
         }
-        moved
     }
 
     /// Check the KKT conditions of the current point (the multipliers' signs were checked
@@ -1098,8 +1094,13 @@ impl Core {
     /// not contract, which the progress test sees after one correction.
     fn same_set_solve(&mut self) -> bool {
         let (n, m) = (self.n, self.m);
-        let moved = self.clip();
-        let mut carried = std::mem::take(&mut self.carry) && !moved && self.carry_q.len() == n;
+        // A carried point is the last certified one, untouched since: free variables
+        // within their bounds and fixed ones on theirs, so clipping would not move it.
+        let carry = std::mem::take(&mut self.carry);
+        if !carry {
+            self.clip();
+        }
+        let mut carried = carry && self.carry_q.len() == n;
         let mut sc = std::mem::take(&mut self.scratch);
         sc.resize(n, m);
         sc.x0.copy_from_slice(&self.x);
@@ -1152,29 +1153,28 @@ impl Core {
                 self.y[r] += sc.dy[r];
             }
         }
+        // Whether every variable lies within its bounds exactly (not only to tolerance).
+        let mut inside = true;
         if done {
             // The bound multipliers from the last residual's terms, and the optimality
-            // of the working set.
+            // of the working set, in one pass.
             let tol_d = self.tol_dual();
             for k in 0..n {
-                self.mu[k] = if self.st[k] == FREE {
-                    0.0
-                } else {
-                    -(sc.g[k] + sc.aty[k])
-                };
-            }
-            done = (0..n).all(|k| match self.st[k] {
-                FREE => {
+                let x = self.x[k];
+                if self.st[k] == FREE {
+                    self.mu[k] = 0.0;
                     let tol = TOL_PRIMAL * self.scale[k];
-                    self.x[k] <= self.ub[k] + tol && self.x[k] >= self.lb[k] - tol
+                    done &= x <= self.ub[k] + tol && x >= self.lb[k] - tol;
+                } else {
+                    self.mu[k] = -(sc.g[k] + sc.aty[k]);
+                    done &= (self.st[k] as f64) * self.mu[k] >= -tol_d;
                 }
-                side => (side as f64) * self.mu[k] >= -tol_d,
-            });
+                inside &= x >= self.lb[k] && x <= self.ub[k];
+            }
         }
         if done {
             // A free variable outside its bound by round-off moves onto it; only then has
             // the certificate to be taken again.
-            let inside = (0..n).all(|k| self.x[k] >= self.lb[k] && self.x[k] <= self.ub[k]);
             if !inside {
                 self.clip();
                 done = self.exact_residual(&mut sc).certified();
@@ -1534,11 +1534,11 @@ impl ActiveSetQp {
 
     /// Keep the core's working set in the original variables' indices.
     fn store_warm(&mut self, n_full: usize) {
-        let mut warm = vec![FREE; n_full];
+        self.warm.clear();
+        self.warm.resize(n_full, FREE);
         for (k, &c) in self.pre.free.iter().enumerate() {
-            warm[c] = self.core.st[k];
+            self.warm[c] = self.core.st[k];
         }
-        self.warm = warm;
     }
 
     /// Forget the point, the multipliers and the working set.

@@ -209,6 +209,25 @@ fn row_of<'a>(ptr: &[usize], entries: &'a [(usize, f64)], r: usize) -> &'a [(usi
     &entries[ptr[r]..ptr[r + 1]]
 }
 
+/// `(group, entry)` pairs as one flat list by group (a stable counting sort, so each
+/// group keeps its entries' order), for [`row_of`].
+fn group(groups: usize, items: Vec<(usize, (usize, f64))>) -> (Vec<usize>, Vec<(usize, f64)>) {
+    let mut ptr = vec![0usize; groups + 1];
+    for &(g, _) in &items {
+        ptr[g + 1] += 1;
+    }
+    for g in 0..groups {
+        ptr[g + 1] += ptr[g];
+    }
+    let mut next = ptr.clone();
+    let mut out = vec![(0, 0.0); items.len()];
+    for (g, e) in items {
+        out[next[g]] = e;
+        next[g] += 1;
+    }
+    (ptr, out)
+}
+
 /// A presolved QP: fixed variables and singleton rows eliminated (see [`ClarabelQp`]).
 #[derive(Default, Clone)]
 pub(crate) struct Presolved {
@@ -230,9 +249,12 @@ pub(crate) struct Presolved {
     row_entries: Vec<(usize, f64)>,
     /// Per eliminated row (in `eliminated`'s order), the terms of the stationarity
     /// residual of its variable: `P` entries `(column, value)` and kept rows' `A` entries
-    /// `(row, value)`. Recovery needs that residual there only.
-    elim_p: Vec<Vec<(usize, f64)>>,
-    elim_a: Vec<Vec<(usize, f64)>>,
+    /// `(row, value)`, those of row `e` at `elim_p_ptr[e]..elim_p_ptr[e + 1]` (and the same
+    /// for `A`). Recovery needs that residual there only, at every solve.
+    elim_p_ptr: Vec<usize>,
+    elim_p: Vec<(usize, f64)>,
+    elim_a_ptr: Vec<usize>,
+    elim_a: Vec<(usize, f64)>,
     /// Position in `eliminated` of each variable fixed by a row (`usize::MAX`: none).
     elim_pos: Vec<usize>,
     /// Presolve proved the constraints inconsistent.
@@ -344,27 +366,28 @@ impl Presolved {
         for (e, &(_, c, _)) in eliminated.iter().enumerate() {
             elim_pos[c] = e;
         }
-        let mut elim_p = vec![Vec::new(); eliminated.len()];
-        let mut elim_a = vec![Vec::new(); eliminated.len()];
+        let (mut elim_p, mut elim_a) = (Vec::new(), Vec::new());
         if !eliminated.is_empty() {
             let t = &data.p_upper;
             for k in 0..t.v.len() {
                 let (i, j, v) = (t.i[k], t.j[k], t.v[k]);
                 if elim_pos[i] != usize::MAX {
-                    elim_p[elim_pos[i]].push((j, v));
+                    elim_p.push((elim_pos[i], (j, v)));
                 }
                 if i != j && elim_pos[j] != usize::MAX {
-                    elim_p[elim_pos[j]].push((i, v));
+                    elim_p.push((elim_pos[j], (i, v)));
                 }
             }
             for r in (0..m_eq).filter(|&r| alive[r]) {
                 for &(c, v) in row_of(&row_ptr, &row_entries, r) {
                     if elim_pos[c] != usize::MAX {
-                        elim_a[elim_pos[c]].push((r, v));
+                        elim_a.push((elim_pos[c], (r, v)));
                     }
                 }
             }
         }
+        let (elim_p_ptr, elim_p) = group(eliminated.len(), elim_p);
+        let (elim_a_ptr, elim_a) = group(eliminated.len(), elim_a);
         Presolved {
             m_eq,
             free: (0..n).filter(|&k| !fixed[k]).collect(),
@@ -374,7 +397,9 @@ impl Presolved {
             eliminated,
             row_ptr,
             row_entries,
+            elim_p_ptr,
             elim_p,
+            elim_a_ptr,
             elim_a,
             elim_pos,
             infeasible,
@@ -452,10 +477,10 @@ impl Presolved {
             .map(|(e, &(_, c, _))| {
                 // Accumulated in the order of a full `q + Px + Aᵀy`, term by term.
                 let mut g = q[c];
-                for &(j, v) in &self.elim_p[e] {
+                for &(j, v) in row_of(&self.elim_p_ptr, &self.elim_p, e) {
                     g += v * x[j];
                 }
-                for &(r, v) in &self.elim_a[e] {
+                for &(r, v) in row_of(&self.elim_a_ptr, &self.elim_a, e) {
                     g += v * y[r];
                 }
                 g
