@@ -12,8 +12,9 @@
 //!   untimed first, so the penalty and working set are those of the run.
 //!
 //! - `outer_iteration/*`: what each outer (SQP) iteration does before its QPs, for the
-//!   same agent with non-zero equality multipliers (so the constraint curvature is
-//!   computed): the linearization, and the whole QP construction (linearization,
+//!   same agent with non-zero equality multipliers: the complete linearization (with all
+//!   of the constraint curvature), and the whole QP construction (the linearization
+//!   without the off-diagonal curvature the convexification does not ask for,
 //!   convexification, assembly).
 //!
 //! `cargo bench -p dyncoop-launcher`; the full step takes ~10 s a sample, so it runs ten.
