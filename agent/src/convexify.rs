@@ -50,8 +50,9 @@ impl Convexifier {
     ///
     /// `h_constraints` may be incomplete, its diagonal exact and other entries still to be
     /// computed ([`crate::nlp::Nlp::linearize_deferred`]): `complete` fills them into its
-    /// values, and is called only when the rule needs them, i.e. unless a diagonal entry
-    /// of the Lagrangian Hessian already shows the curvature below −1.
+    /// values, and is called only when the rule needs them: always without `allow_drop`,
+    /// otherwise unless a diagonal entry of the Lagrangian Hessian is at most −1 (or NaN),
+    /// which decides the drop by itself.
     pub fn convexify(
         &mut self,
         n: usize,
@@ -250,8 +251,8 @@ impl ShiftedInertia {
         // A positive definite matrix has a positive diagonal. The factorization agrees:
         // a pivot is its diagonal entry minus non-negative terms while the pivots before
         // it are positive, and rounding keeps that order, so the answer is the same
-        // without the factorization. (With the equality multipliers' curvature, the
-        // satellites' Hessians mostly fail the "curvature below −1" test this way.)
+        // without the factorization. ([`Convexifier::convexify`] asks the same of the
+        // curvature test's diagonal before loading, with the same sums.)
         if self.shifted.iter().any(|&v| v <= 0.0 || v.is_nan()) {
             return false;
         }
@@ -544,29 +545,45 @@ mod tests {
     }
 
     /// With the off-diagonal curvature left out (NaN here, so a value read before it is
-    /// filled would show), the result is the complete curvature's bit for bit, and the
-    /// curvature is completed exactly when no diagonal entry decides the drop.
+    /// filled would show), the result is the complete curvature's bit for bit, the drop
+    /// decision is the inertia test's on the complete Lagrangian, and the curvature is
+    /// completed exactly when no diagonal entry decides the drop, also where a diagonal
+    /// entry is a sum of several terms and where it is −1 exactly.
     #[test]
     fn deferred_curvature_is_completed_only_when_needed_works() {
         let n = 12;
         let mut cost = Triplets::new(n, n);
         (0..n).for_each(|i| cost.push(i, i, 1.0));
-        let band = |diag: f64, off: f64, low: Option<usize>| {
+        // A band with diagonal `diag`, plus extra diagonal terms `(index, value)`.
+        let band = |diag: f64, off: f64, extra: &[(usize, f64)]| {
             let mut t = Triplets::new(n, n);
             for i in 0..n {
-                t.push(i, i, if Some(i) == low { -3.0 } else { diag });
+                t.push(i, i, diag);
                 if i + 1 < n {
                     t.push(i, i + 1, off);
                 }
             }
+            extra.iter().for_each(|&(i, v)| t.push(i, i, v));
             t
         };
         // (curvature, whether the diagonal decides, whether the curvature is dropped)
         for (cons, by_diagonal, drop) in [
-            (band(0.5, 0.2, Some(4)), true, true),
-            (band(0.5, 2.0, None), false, true),
-            (band(0.5, 0.2, None), false, false),
+            (band(0.5, 0.2, &[(4, -3.5)]), true, true),
+            // 1 + 0.5 − 2.5 = −1: H + I has a zero pivot there.
+            (band(0.5, 0.2, &[(4, -2.5)]), true, true),
+            // 1 + 0.5 − 1.5 − 1.1 = −1.1, from three curvature terms.
+            (band(0.5, 0.2, &[(7, -1.5), (7, -1.1)]), true, true),
+            (band(0.5, 0.2, &[(7, -1.5), (7, -0.9)]), false, false),
+            (band(0.5, 2.0, &[]), false, true),
+            (band(0.5, 0.2, &[]), false, false),
         ] {
+            let mut lagrangian = cost.clone();
+            lagrangian.extend_shifted(&cons, 0, 0);
+            assert_eq!(
+                !is_pd_shifted(&lagrangian, -DROP_CURVATURE_BELOW),
+                drop,
+                "test case setup"
+            );
             let off: Vec<usize> = (0..cons.v.len())
                 .filter(|&k| cons.i[k] != cons.j[k])
                 .collect();
