@@ -130,19 +130,15 @@ impl Convexifier {
 }
 
 /// Whether a diagonal entry of `H + σI` is not positive (or NaN), `H`'s duplicates summed
-/// in the order, and so with the rounding, of [`CscCache::values_into`]: then `H + σI` is
-/// not positive definite, and [`ShiftedInertia::is_pd`] says so on the same sums.
+/// in triplet order, as [`CscCache::values_into`] sums them: then `H + σI` is not positive
+/// definite, and [`ShiftedInertia::is_pd`] says so on the same sums. (That conversion
+/// assigns an entry's first term where this adds it to zero; the two differ at most in
+/// the sign of a zero sum, which the test cannot see.)
 fn diagonal_rules_out_pd(h: &Triplets, n: usize, sigma: f64) -> bool {
     let mut d = vec![0.0; n];
-    let mut seen = vec![false; n];
     for k in 0..h.v.len() {
-        let i = h.i[k];
-        if i == h.j[k] {
-            if seen[i] {
-                d[i] += h.v[k];
-            } else {
-                (d[i], seen[i]) = (h.v[k], true);
-            }
+        if h.i[k] == h.j[k] {
+            d[h.i[k]] += h.v[k];
         }
     }
     d.iter().any(|&v| {

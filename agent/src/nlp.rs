@@ -7,6 +7,7 @@
 //! collision avoidance). The objective is a sum of [`ObjectiveTerm`]s, each tagged with the cost part it
 //! belongs to so runs can report tracking, cooperation and change costs separately.
 
+use crate::convexify::{Convexifier, ConvexifyInfo};
 use crate::sparse::Triplets;
 use dyncoop_dynamics::{Dynamics, Sampled};
 use nalgebra::SVector;
@@ -371,6 +372,29 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> Nlp<M, NX, NU> {
     /// ([`Nlp::fill_curvature`]). The rest is [`Nlp::linearize`]'s, bit for bit.
     pub fn linearize_deferred(&self, z: &[f64], lambda: &[f64], nu: &[f64]) -> Linearization {
         self.linearize_with(z, lambda, nu, true)
+    }
+
+    /// The linearization at `z` and the convexified Lagrangian Hessian of
+    /// [`Convexifier::convexify`], the off-diagonal curvature computed only if the rule
+    /// asks for it: what the agents' outer iterations and the centralized oracle both use.
+    pub fn linearize_convexified(
+        &self,
+        z: &[f64],
+        lambda: &[f64],
+        nu: &[f64],
+        convexifier: &mut Convexifier,
+        allow_drop: bool,
+    ) -> (Linearization, Triplets, ConvexifyInfo) {
+        let lin = self.linearize_deferred(z, lambda, nu);
+        let (h, info) = convexifier.convexify(
+            self.n,
+            &lin.h_cost,
+            &lin.h_constraints,
+            lin.multipliers_zero,
+            allow_drop,
+            |v| self.fill_curvature(z, lambda, &lin.pending, v),
+        );
+        (lin, h, info)
     }
 
     /// Write the curvature entries `pending` (of a [`Nlp::linearize_deferred`] at the same

@@ -109,15 +109,9 @@ pub fn centralized_sqp_with<M: Dynamics<NX, NU>, const NX: usize, const NU: usiz
         let mut in_start = Vec::with_capacity(agents.len());
         for (ai, a) in agents.iter_mut().enumerate() {
             let map = &maps[ai];
-            let lin = a.nlp.linearize_deferred(&a.w, &a.lambda, &a.nu);
-            let (h, _) = a.convexifier.convexify(
-                a.nlp.n,
-                &lin.h_cost,
-                &lin.h_constraints,
-                lin.multipliers_zero,
-                allow_drop,
-                |v| a.nlp.fill_curvature(&a.w, &a.lambda, &lin.pending, v),
-            );
+            let (lin, h, _) =
+                a.nlp
+                    .linearize_convexified(&a.w, &a.lambda, &a.nu, &mut a.convexifier, allow_drop);
             for k in 0..h.v.len() {
                 p.push_sym_upper(map[h.i[k]], map[h.j[k]], h.v[k]);
             }

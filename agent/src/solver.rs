@@ -1043,15 +1043,7 @@ pub fn outer_qp<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     drop_curvature: bool,
 ) -> (QpData, ConvexifyInfo) {
     let n = nlp.n;
-    let lin = nlp.linearize_deferred(w, lambda, nu);
-    let (mut p, info) = convexifier.convexify(
-        n,
-        &lin.h_cost,
-        &lin.h_constraints,
-        lin.multipliers_zero,
-        drop_curvature,
-        |v| nlp.fill_curvature(w, lambda, &lin.pending, v),
-    );
+    let (lin, mut p, info) = nlp.linearize_convexified(w, lambda, nu, convexifier, drop_curvature);
     for k in 0..n {
         p.push(k, k, rho);
     }
