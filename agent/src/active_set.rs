@@ -764,8 +764,8 @@ impl Core {
         let (n, m) = (self.n, self.m);
         let mut r = std::mem::take(&mut self.work);
         r.resize(n + m, 0.0);
-        for k in 0..n {
-            r[k] = if self.st0[k] == FREE { rx[k] } else { 0.0 };
+        for ((rk, &v), &s0) in r[..n].iter_mut().zip(&rx[..n]).zip(&self.st0[..n]) {
+            *rk = if s0 == FREE { v } else { 0.0 };
         }
         r[n..n + m].copy_from_slice(ry);
         let mut t: Vec<f64> = self
@@ -778,8 +778,9 @@ impl Core {
             .collect();
         let res = self.bordered_solve(&mut r, &mut t);
         if res.is_ok() {
-            for k in 0..n {
-                dx[k] = if self.st[k] == FREE && self.st0[k] == FREE {
+            let (st, st0) = (&self.st[..n], &self.st0[..n]);
+            for (k, d) in dx[..n].iter_mut().enumerate() {
+                *d = if st[k] == FREE && st0[k] == FREE {
                     r[k]
                 } else {
                     0.0
@@ -1007,18 +1008,17 @@ impl Core {
     /// a pass over `P` and `A`; it differs from a fresh residual by the round-off of one
     /// addition per entry.
     fn carried_residual(&self, sc: &mut Scratch) -> Residual {
+        let n = self.n;
         let (mut scale, mut stat) = (1.0f64, 0.0f64);
-        for k in 0..self.n {
-            let dq = self.q[k] - self.carry_q[k];
-            let g = sc.g[k] + dq;
-            sc.g[k] = g;
-            let rx = if self.st[k] == FREE {
-                -(g + sc.aty[k])
-            } else {
-                0.0
-            };
-            sc.rx[k] = rx;
-            scale = scale.max(g.abs().max(sc.aty[k].abs()));
+        let (q, q0, st) = (&self.q[..n], &self.carry_q[..n], &self.st[..n]);
+        let (sg, saty, srx) = (&mut sc.g[..n], &sc.aty[..n], &mut sc.rx[..n]);
+        for k in 0..n {
+            let g = sg[k] + (q[k] - q0[k]);
+            sg[k] = g;
+            let aty = saty[k];
+            let rx = if st[k] == FREE { -(g + aty) } else { 0.0 };
+            srx[k] = rx;
+            scale = scale.max(g.abs().max(aty.abs()));
             stat = stat.max(rx.abs());
         }
         self.with_equality_part(sc, stat, scale)
@@ -1028,7 +1028,8 @@ impl Core {
     /// already in `sc`.
     fn with_equality_part(&self, sc: &Scratch, stat: f64, scale: f64) -> Residual {
         let (mut bscale, mut eq) = (1.0f64, 0.0f64);
-        for ((ry, ax), b) in sc.ry.iter().zip(&sc.ax).zip(&self.b) {
+        let m = self.m;
+        for ((ry, ax), b) in sc.ry[..m].iter().zip(&sc.ax[..m]).zip(&self.b[..m]) {
             bscale = bscale.max(b.abs().max(ax.abs()));
             eq = eq.max(ry.abs());
         }
@@ -1048,32 +1049,39 @@ impl Core {
         let (n, m) = (self.n, self.m);
         sc.resize(n, m);
         // One pass over the columns: `Px` by columns of the symmetric `P`, `Aᵀy` by
-        // columns of `A`, and `Ax` scattered from the same column.
+        // columns of `A`, and `Ax` scattered from the same column. Every vector is sliced
+        // once: indexed through `self` and `sc`, each one's pointer and length were loaded
+        // again after every store (a store into one buffer might, as far as the compiler
+        // can tell, move another), a third of the residual's instructions.
         let (p, a) = (&self.p, &self.a);
-        let (x, y) = (&self.x[..n], &self.y[..m]);
-        sc.ax.iter_mut().for_each(|v| *v = 0.0);
+        let (x, y, q, st) = (&self.x[..n], &self.y[..m], &self.q[..n], &self.st[..n]);
+        let (pc, pr, pv) = (&p.colptr[..=n], &p.rowval[..], &p.nzval[..]);
+        let (ac, ar, av) = (&a.colptr[..=n], &a.rowval[..], &a.nzval[..]);
+        let ax = &mut sc.ax[..m];
+        ax.iter_mut().for_each(|v| *v = 0.0);
+        let (sg, saty, srx) = (&mut sc.g[..n], &mut sc.aty[..n], &mut sc.rx[..n]);
         let (mut scale, mut stat) = (1.0f64, 0.0f64);
         for k in 0..n {
-            let (p0, p1) = (p.colptr[k], p.colptr[k + 1]);
-            let mut g = self.q[k];
-            for (&i, &v) in p.rowval[p0..p1].iter().zip(&p.nzval[p0..p1]) {
+            let (p0, p1) = (pc[k], pc[k + 1]);
+            let mut g = q[k];
+            for (&i, &v) in pr[p0..p1].iter().zip(&pv[p0..p1]) {
                 g += v * x[i];
             }
-            let (a0, a1) = (a.colptr[k], a.colptr[k + 1]);
+            let (a0, a1) = (ac[k], ac[k + 1]);
             let xk = x[k];
             let mut aty = 0.0;
-            for (&r, &v) in a.rowval[a0..a1].iter().zip(&a.nzval[a0..a1]) {
+            for (&r, &v) in ar[a0..a1].iter().zip(&av[a0..a1]) {
                 aty += v * y[r];
-                sc.ax[r] += v * xk;
+                ax[r] += v * xk;
             }
-            sc.g[k] = g;
-            sc.aty[k] = aty;
-            let rx = if self.st[k] == FREE { -(g + aty) } else { 0.0 };
-            sc.rx[k] = rx;
+            sg[k] = g;
+            saty[k] = aty;
+            let rx = if st[k] == FREE { -(g + aty) } else { 0.0 };
+            srx[k] = rx;
             scale = scale.max(g.abs().max(aty.abs()));
             stat = stat.max(rx.abs());
         }
-        for ((ry, &ax), &b) in sc.ry.iter_mut().zip(&sc.ax).zip(&self.b) {
+        for ((ry, &ax), &b) in sc.ry[..m].iter_mut().zip(&sc.ax[..m]).zip(&self.b[..m]) {
             *ry = b - ax;
         }
         self.with_equality_part(sc, stat, scale)
@@ -1146,11 +1154,11 @@ impl Core {
             {
                 break;
             }
-            for k in 0..n {
-                self.x[k] += sc.dx[k];
+            for (x, dx) in self.x[..n].iter_mut().zip(&sc.dx[..n]) {
+                *x += dx;
             }
-            for r in 0..m {
-                self.y[r] += sc.dy[r];
+            for (y, dy) in self.y[..m].iter_mut().zip(&sc.dy[..m]) {
+                *y += dy;
             }
         }
         // Whether every variable lies within its bounds exactly (not only to tolerance).
@@ -1159,17 +1167,20 @@ impl Core {
             // The bound multipliers from the last residual's terms, and the optimality
             // of the working set, in one pass.
             let tol_d = self.tol_dual();
+            let (xs, st, lb, ub) = (&self.x[..n], &self.st[..n], &self.lb[..n], &self.ub[..n]);
+            let (scale, mu) = (&self.scale[..n], &mut self.mu[..n]);
+            let (g, aty) = (&sc.g[..n], &sc.aty[..n]);
             for k in 0..n {
-                let x = self.x[k];
-                if self.st[k] == FREE {
-                    self.mu[k] = 0.0;
-                    let tol = TOL_PRIMAL * self.scale[k];
-                    done &= x <= self.ub[k] + tol && x >= self.lb[k] - tol;
+                let x = xs[k];
+                if st[k] == FREE {
+                    mu[k] = 0.0;
+                    let tol = TOL_PRIMAL * scale[k];
+                    done &= x <= ub[k] + tol && x >= lb[k] - tol;
                 } else {
-                    self.mu[k] = -(sc.g[k] + sc.aty[k]);
-                    done &= (self.st[k] as f64) * self.mu[k] >= -tol_d;
+                    mu[k] = -(g[k] + aty[k]);
+                    done &= (st[k] as f64) * mu[k] >= -tol_d;
                 }
-                inside &= x >= self.lb[k] && x <= self.ub[k];
+                inside &= x >= lb[k] && x <= ub[k];
             }
         }
         if done {
