@@ -848,11 +848,11 @@ impl Core {
             self.kkt_solve_once(&res_x, &res_y, &mut ddx, &mut dy)?;
             prev_dx.copy_from_slice(&dx);
             prev_y.copy_from_slice(&y);
-            for k in 0..n {
-                dx[k] += ddx[k];
+            for (d, dd) in dx.iter_mut().zip(&ddx) {
+                *d += dd;
             }
-            for r in 0..m {
-                y[r] += dy[r];
+            for (v, dv) in y.iter_mut().zip(&dy) {
+                *v += dv;
             }
         }
         if last <= TOL_ACCEPT {
@@ -879,28 +879,33 @@ impl Core {
         res_y: &mut [f64],
     ) -> f64 {
         let (n, m) = (self.n, self.m);
-        let (p, a) = (&self.p, &self.a);
+        // Sliced once, as in `exact_residual`.
+        let (rx, ry, dx, y) = (&rx[..n], &ry[..m], &dx[..n], &y[..m]);
+        let (res_x, res_y) = (&mut res_x[..n], &mut res_y[..m]);
+        let (m_reg, st) = (&self.m_reg[..m], &self.st[..n]);
+        let (pc, pr, pv) = (&self.p.colptr[..=n], &self.p.rowval[..], &self.p.nzval[..]);
+        let (ac, ar, av) = (&self.a.colptr[..=n], &self.a.rowval[..], &self.a.nzval[..]);
         let mut scale = 1.0f64;
         for r in 0..m {
             scale = scale.max(ry[r].abs());
-            res_y[r] = ry[r] + self.m_reg[r] * y[r];
+            res_y[r] = ry[r] + m_reg[r] * y[r];
         }
         for k in 0..n {
-            let (a0, a1) = (a.colptr[k], a.colptr[k + 1]);
-            let (rows, vals) = (&a.rowval[a0..a1], &a.nzval[a0..a1]);
+            let (a0, a1) = (ac[k], ac[k + 1]);
+            let (rows, vals) = (&ar[a0..a1], &av[a0..a1]);
             let dxk = dx[k];
             if dxk != 0.0 {
                 for (&r, &v) in rows.iter().zip(vals) {
                     res_y[r] -= v * dxk;
                 }
             }
-            if self.st[k] != FREE {
+            if st[k] != FREE {
                 res_x[k] = 0.0;
                 continue;
             }
-            let (p0, p1) = (p.colptr[k], p.colptr[k + 1]);
+            let (p0, p1) = (pc[k], pc[k + 1]);
             let mut px = 0.0;
-            for (&i, &v) in p.rowval[p0..p1].iter().zip(&p.nzval[p0..p1]) {
+            for (&i, &v) in pr[p0..p1].iter().zip(&pv[p0..p1]) {
                 px += v * dx[i];
             }
             let mut aty = 0.0;

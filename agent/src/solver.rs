@@ -511,8 +511,9 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                 report.qp_solves += 1;
                 let mut ok = false;
                 if ready {
-                    for i in 0..n {
-                        q[i] = grad[i] + self.gamma[i] + rho * (w[i] - zbar[i]);
+                    let (g, gamma, wv, zb) = (&grad[..n], &self.gamma[..n], &w[..n], &zbar[..n]);
+                    for (i, qi) in q[..n].iter_mut().enumerate() {
+                        *qi = g[i] + gamma[i] + rho * (wv[i] - zb[i]);
                     }
                     let qp = &mut self.qp;
                     let sol = timed(&mut report.qp_time, || {
@@ -522,8 +523,10 @@ impl<M: Dynamics<NX, NU> + Clone + Send + Sync, const NX: usize, const NU: usize
                     report.qp_iterations += sol.iterations as u64;
                     report.qp_backend_fallbacks += sol.reference_fallback as u32;
                     if sol.status.usable() {
-                        for i in 0..n {
-                            w_local[i] = w[i] + sol.x[i];
+                        for ((wl, &wi), &xi) in
+                            w_local[..n].iter_mut().zip(&w[..n]).zip(&sol.x[..n])
+                        {
+                            *wl = wi + xi;
                         }
                         self.lambda.copy_from_slice(&sol.y_eq);
                         self.nu.copy_from_slice(&sol.y_in);
