@@ -1054,10 +1054,10 @@ impl Core {
         let (n, m) = (self.n, self.m);
         sc.resize(n, m);
         // One pass over the columns: `Px` by columns of the symmetric `P`, `Aᵀy` by
-        // columns of `A`, and `Ax` scattered from the same column. Every vector is sliced
-        // once: indexed through `self` and `sc`, each one's pointer and length were loaded
-        // again after every store (a store into one buffer might, as far as the compiler
-        // can tell, move another), a third of the residual's instructions.
+        // columns of `A`, and `Ax` scattered from the same column. The vectors are sliced
+        // before the loop: with their lengths known most index checks go, and the
+        // scratch vectors' buffers (behind `&mut`) need not be re-read through `sc`
+        // after each store into `ax`.
         let (p, a) = (&self.p, &self.a);
         let (x, y, q, st) = (&self.x[..n], &self.y[..m], &self.q[..n], &self.st[..n]);
         let (pc, pr, pv) = (&p.colptr[..=n], &p.rowval[..], &p.nzval[..]);
