@@ -227,7 +227,10 @@ struct Core {
     factorizations: u32,
     k0_solves: u64,
     work: Vec<f64>,
+    /// The border part of [`Core::kkt_solve_once`]'s right-hand side.
+    work_border: Vec<f64>,
     scratch: Scratch,
+    refine: RefineScratch,
     /// Pattern of the last setup's `P` upper triangle, and for each entry of the full `P`
     /// its index there.
     p_upper_pattern: (Vec<usize>, Vec<usize>),
@@ -293,6 +296,25 @@ impl Scratch {
             v.resize(m, 0.0);
         }
     }
+}
+
+/// Work vectors of [`Core::kkt_solve_refined`] and [`Core::fresh_solve`], kept so that
+/// the multiplier loop allocates only the solution it returns (it called the allocator
+/// a dozen times per working set it visited). Every vector is written in full before it
+/// is read, except `x_fix` and `px`, which are zeroed.
+#[derive(Default)]
+struct RefineScratch {
+    ddx: Vec<f64>,
+    dy: Vec<f64>,
+    prev_dx: Vec<f64>,
+    prev_y: Vec<f64>,
+    res_x: Vec<f64>,
+    res_y: Vec<f64>,
+    x_fix: Vec<f64>,
+    px: Vec<f64>,
+    rx: Vec<f64>,
+    ry: Vec<f64>,
+    x_prev: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -768,14 +790,12 @@ impl Core {
             *rk = if s0 == FREE { v } else { 0.0 };
         }
         r[n..n + m].copy_from_slice(ry);
-        let mut t: Vec<f64> = self
-            .items
-            .iter()
-            .map(|&it| match it {
-                Item::Fix(_) => 0.0,
-                Item::Release(i) => rx[i],
-            })
-            .collect();
+        let mut t = std::mem::take(&mut self.work_border);
+        t.clear();
+        t.extend(self.items.iter().map(|&it| match it {
+            Item::Fix(_) => 0.0,
+            Item::Release(i) => rx[i],
+        }));
         let res = self.bordered_solve(&mut r, &mut t);
         if res.is_ok() {
             let (st, st0) = (&self.st[..n], &self.st0[..n]);
@@ -794,6 +814,7 @@ impl Core {
             y.copy_from_slice(&r[n..n + m]);
         }
         self.work = r;
+        self.work_border = t;
         res
     }
 
@@ -818,17 +839,37 @@ impl Core {
         let mut dx = vec![0.0; n];
         let mut y = vec![0.0; m];
         self.kkt_solve_once(rx, ry, &mut dx, &mut y)?;
-        let mut ddx = vec![0.0; n];
-        let mut dy = vec![0.0; m];
+        let mut sc = std::mem::take(&mut self.refine);
+        let result = self.refine_from(rx, ry, dx, y, &mut sc);
+        self.refine = sc;
+        result
+    }
+
+    /// The refinement loop of [`Core::kkt_solve_refined`] from its first solve `(dx, y)`.
+    fn refine_from(
+        &mut self,
+        rx: &[f64],
+        ry: &[f64],
+        mut dx: Vec<f64>,
+        mut y: Vec<f64>,
+        sc: &mut RefineScratch,
+    ) -> Result<(Vec<f64>, Vec<f64>), Fail> {
+        let (n, m) = (self.n, self.m);
+        for v in [&mut sc.ddx, &mut sc.prev_dx, &mut sc.res_x] {
+            v.resize(n, 0.0);
+        }
+        for v in [&mut sc.dy, &mut sc.prev_y, &mut sc.res_y] {
+            v.resize(m, 0.0);
+        }
+        let (ddx, dy, res_x, res_y) = (&mut sc.ddx, &mut sc.dy, &mut sc.res_x, &mut sc.res_y);
         // The iterate before the last correction, for when that correction did not pay.
-        let (mut prev_dx, mut prev_y) = (vec![0.0; n], vec![0.0; m]);
-        let (mut res_x, mut res_y) = (vec![0.0; n], vec![0.0; m]);
+        let (prev_dx, prev_y) = (&mut sc.prev_dx, &mut sc.prev_y);
         let mut last = f64::INFINITY;
         for step in 0..=MAX_REFINE {
-            let scale = self.residual((rx, ry), (&dx, &y), &mut res_x, &mut res_y);
+            let scale = self.residual((rx, ry), (&dx, &y), res_x, res_y);
             let err = res_x
                 .iter()
-                .chain(&res_y)
+                .chain(res_y.iter())
                 .fold(0.0f64, |a, v| a.max(v.abs()));
             if !err.is_finite() {
                 return Err(Fail::Numerical("non-finite KKT solution"));
@@ -837,21 +878,21 @@ impl Core {
             // Stop at the target, or when refinement gains less than 10 % a step: that is
             // the round-off floor of this system, and the iterate before is the answer.
             if err_rel > 0.9 * last {
-                std::mem::swap(&mut dx, &mut prev_dx);
-                std::mem::swap(&mut y, &mut prev_y);
+                std::mem::swap(&mut dx, prev_dx);
+                std::mem::swap(&mut y, prev_y);
                 break;
             }
             last = err_rel;
             if err_rel <= TOL_REFINE || step == MAX_REFINE {
                 break;
             }
-            self.kkt_solve_once(&res_x, &res_y, &mut ddx, &mut dy)?;
+            self.kkt_solve_once(res_x, res_y, ddx, dy)?;
             prev_dx.copy_from_slice(&dx);
             prev_y.copy_from_slice(&y);
-            for (d, dd) in dx.iter_mut().zip(&ddx) {
+            for (d, dd) in dx.iter_mut().zip(ddx.iter()) {
                 *d += dd;
             }
-            for (v, dv) in y.iter_mut().zip(&dy) {
+            for (v, dv) in y.iter_mut().zip(dy.iter()) {
                 *v += dv;
             }
         }
@@ -930,21 +971,28 @@ impl Core {
     /// manifold, with its multipliers `y = ŷ + M⁻¹(Ax − b)`.
     fn fresh_solve(&mut self, yhat: &[f64]) -> Result<(), Fail> {
         let n = self.n;
-        let mut x_fix = vec![0.0; n];
+        // The right-hand side's vectors leave `refine` for the solve, which borrows the rest.
+        let mut sc = std::mem::take(&mut self.refine);
+        let (mut x_fix, mut px) = (std::mem::take(&mut sc.x_fix), std::mem::take(&mut sc.px));
+        let (mut rx, mut ry) = (std::mem::take(&mut sc.rx), std::mem::take(&mut sc.ry));
+        self.refine = sc;
+        x_fix.clear();
+        x_fix.resize(n, 0.0);
         for k in 0..n {
             if self.st[k] != FREE {
                 x_fix[k] = self.bound(k, self.st[k]);
             }
         }
-        let mut rx: Vec<f64> = self.q.iter().map(|v| -v).collect();
-        let mut px = vec![0.0; n];
+        rx.clear();
+        rx.extend(self.q.iter().map(|v| -v));
+        px.clear();
+        px.resize(n, 0.0);
         self.p.mul_add(&x_fix, &mut px);
         for k in 0..n {
             rx[k] -= px[k];
         }
-        let mut ry: Vec<f64> = (0..self.m)
-            .map(|r| self.b[r] - self.m_reg[r] * yhat[r])
-            .collect();
+        ry.clear();
+        ry.extend((0..self.m).map(|r| self.b[r] - self.m_reg[r] * yhat[r]));
         for k in 0..n {
             if x_fix[k] != 0.0 {
                 for (r, a) in self.a.col(k) {
@@ -952,11 +1000,15 @@ impl Core {
                 }
             }
         }
-        let (dx, y) = self.kkt_solve(&rx, &ry)?;
-        for k in 0..n {
-            self.x[k] = x_fix[k] + dx[k];
+        let solved = self.kkt_solve(&rx, &ry);
+        if let Ok((dx, _)) = &solved {
+            for k in 0..n {
+                self.x[k] = x_fix[k] + dx[k];
+            }
         }
-        self.y = y;
+        let sc = &mut self.refine;
+        (sc.x_fix, sc.px, sc.rx, sc.ry) = (x_fix, px, rx, ry);
+        self.y = solved?.1;
         self.update_mu();
         Ok(())
     }
@@ -1336,9 +1388,22 @@ impl Core {
     /// linearly independent and the inner Hessian `P + AᵀM⁻¹A` is positive definite, so
     /// every working set it forms is admissible.
     fn inner(&mut self, yhat: &[f64], max_changes: u32) -> Result<(), Fail> {
+        let mut x_prev = std::mem::take(&mut self.refine.x_prev);
+        let result = self.inner_from(yhat, max_changes, &mut x_prev);
+        self.refine.x_prev = x_prev;
+        result
+    }
+
+    /// [`Core::inner`] with the vector that holds the point before each solve.
+    fn inner_from(
+        &mut self,
+        yhat: &[f64],
+        max_changes: u32,
+        x_prev: &mut Vec<f64>,
+    ) -> Result<(), Fail> {
         let n = self.n;
         loop {
-            let x_prev = self.x.clone();
+            x_prev.clone_from(&self.x);
             self.fresh_solve(yhat)?;
             // Ratio test along x_prev → manifold minimizer; ties go to the lowest index.
             let mut alpha = 1.0;
