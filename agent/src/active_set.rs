@@ -298,10 +298,10 @@ impl Scratch {
     }
 }
 
-/// Work vectors of [`Core::kkt_solve_refined`] and [`Core::fresh_solve`], kept so that
-/// the multiplier loop allocates only the solution it returns (it called the allocator
-/// a dozen times per working set it visited). Every vector is written in full before it
-/// is read, except `x_fix` and `px`, which are zeroed.
+/// Work vectors of [`Core::kkt_solve_refined`], [`Core::fresh_solve`] and
+/// [`Core::inner`], kept so that the multiplier loop calls the allocator eleven times
+/// fewer per working set it visits. Every vector is written in full before it is read,
+/// except `x_fix` and `px`, which are zeroed.
 #[derive(Default)]
 struct RefineScratch {
     ddx: Vec<f64>,
