@@ -231,6 +231,9 @@ struct Core {
     work_border: Vec<f64>,
     scratch: Scratch,
     refine: RefineScratch,
+    fresh: FreshScratch,
+    /// [`Core::inner`]'s point before each solve.
+    x_prev: Vec<f64>,
     /// Pattern of the last setup's `P` upper triangle, and for each entry of the full `P`
     /// its index there.
     p_upper_pattern: (Vec<usize>, Vec<usize>),
@@ -298,10 +301,9 @@ impl Scratch {
     }
 }
 
-/// Work vectors of [`Core::kkt_solve_refined`], [`Core::fresh_solve`] and
-/// [`Core::inner`], kept so that the multiplier loop calls the allocator eleven times
-/// fewer per working set it visits. Every vector is written in full before it is read,
-/// except `x_fix` and `px`, which are zeroed.
+/// Work vectors of [`Core::kkt_solve_refined`], kept (with [`FreshScratch`] and
+/// `Core::x_prev`) so that the multiplier loop calls the allocator eleven times fewer per
+/// working set it visits. Each is written in full before it is read.
 #[derive(Default)]
 struct RefineScratch {
     ddx: Vec<f64>,
@@ -310,11 +312,16 @@ struct RefineScratch {
     prev_y: Vec<f64>,
     res_x: Vec<f64>,
     res_y: Vec<f64>,
+}
+
+/// The right-hand side [`Core::fresh_solve`] builds; `x_fix` and `px` are zeroed first,
+/// `rx` and `ry` written in full.
+#[derive(Default)]
+struct FreshScratch {
     x_fix: Vec<f64>,
     px: Vec<f64>,
     rx: Vec<f64>,
     ry: Vec<f64>,
-    x_prev: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -971,11 +978,12 @@ impl Core {
     /// manifold, with its multipliers `y = ŷ + M⁻¹(Ax − b)`.
     fn fresh_solve(&mut self, yhat: &[f64]) -> Result<(), Fail> {
         let n = self.n;
-        // The right-hand side's vectors leave `refine` for the solve, which borrows the rest.
-        let mut sc = std::mem::take(&mut self.refine);
-        let (mut x_fix, mut px) = (std::mem::take(&mut sc.x_fix), std::mem::take(&mut sc.px));
-        let (mut rx, mut ry) = (std::mem::take(&mut sc.rx), std::mem::take(&mut sc.ry));
-        self.refine = sc;
+        let FreshScratch {
+            mut x_fix,
+            mut px,
+            mut rx,
+            mut ry,
+        } = std::mem::take(&mut self.fresh);
         x_fix.clear();
         x_fix.resize(n, 0.0);
         for k in 0..n {
@@ -1006,8 +1014,7 @@ impl Core {
                 self.x[k] = x_fix[k] + dx[k];
             }
         }
-        let sc = &mut self.refine;
-        (sc.x_fix, sc.px, sc.rx, sc.ry) = (x_fix, px, rx, ry);
+        self.fresh = FreshScratch { x_fix, px, rx, ry };
         self.y = solved?.1;
         self.update_mu();
         Ok(())
@@ -1388,9 +1395,9 @@ impl Core {
     /// linearly independent and the inner Hessian `P + AᵀM⁻¹A` is positive definite, so
     /// every working set it forms is admissible.
     fn inner(&mut self, yhat: &[f64], max_changes: u32) -> Result<(), Fail> {
-        let mut x_prev = std::mem::take(&mut self.refine.x_prev);
+        let mut x_prev = std::mem::take(&mut self.x_prev);
         let result = self.inner_from(yhat, max_changes, &mut x_prev);
-        self.refine.x_prev = x_prev;
+        self.x_prev = x_prev;
         result
     }
 
