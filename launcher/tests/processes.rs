@@ -575,13 +575,31 @@ fn hostile_messages_are_dropped_works() {
     run(&file, &dir.join("clean"), &[]);
     let out = dir.join("attacked");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
-    wait_for_steps(&out, 2, &mut child);
+    // The attacker's endpoints are opened while the agents start, not after the first
+    // steps: opening eighteen connections can take longer than this run's remaining
+    // steps (CI once saw 6 rounds). Not before `pids.json` either: until the children
+    // are spawned the launcher may still clear the run's namespace.
+    let started = Instant::now();
+    while serde_json::from_str::<serde_json::Value>(
+        &std::fs::read_to_string(out.join("pids.json")).unwrap_or_default(),
+    )
+    .is_err()
+    {
+        assert!(
+            started.elapsed() < WATCHDOG,
+            "the run never spawned its agents"
+        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("launcher exited ({status}) before spawning its agents");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let run_json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     let run_id = run_json["run"].as_u64().unwrap();
-    let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
     let secret = std::fs::read_to_string(out.join("run.secret")).unwrap();
     let secret = dyncoop_protocol::ipc::parse_secret(&secret).unwrap();
+    let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
     let stranger =
         RunNamespace::for_scenario(run_id, &dyncoop_protocol::Scenario::load(&file).unwrap());
     let ns = stranger.clone().with_secret(secret);
@@ -596,18 +614,25 @@ fn hostile_messages_are_dropped_works() {
     fake_launcher.connect("plant").unwrap();
     fake_plant.connect("plant").unwrap();
     fake_agent.connect("plant").unwrap();
+    let opened = started.elapsed();
+    wait_for_steps(&out, 2, &mut child);
     let act = |input: Vec<f64>| Actuation {
         input,
         stats: Default::default(),
     };
-    // Attack every step until the run ends, with the steps under way and next.
-    let until = Instant::now() + WATCHDOG;
+    // Attack every step, with the steps under way and next, until two are left: the
+    // attacker's endpoints are closed before the launcher removes the run's shared memory
+    // at its end (closed after, iceoryx2 warns about every file gone).
+    let attack = Instant::now();
     let mut sent = 0;
-    while child.try_wait().unwrap().is_none() {
-        assert!(Instant::now() < until, "attacked run did not end");
+    loop {
+        assert!(started.elapsed() < WATCHDOG, "attacked run did not end");
         let done = std::fs::read_to_string(out.join("steps.jsonl"))
             .map(|t| t.lines().count() as u32)
             .unwrap_or(0);
+        if done >= 28 || child.try_wait().unwrap().is_some() {
+            break;
+        }
         for step in [done, done + 1] {
             let short = Measurement {
                 states: (1..=5).map(|a| (a, vec![1.0, 2.0, 3.0])).collect(),
@@ -636,7 +661,12 @@ fn hostile_messages_are_dropped_works() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    assert!(sent > 10, "the attack ran only {sent} rounds");
+    let attack = attack.elapsed();
+    drop((fake_plant, fake_agent, fake_launcher));
+    assert!(
+        sent > 10,
+        "the attack ran only {sent} rounds in {attack:?} (endpoints opened after {opened:?})"
+    );
     assert!(wait(child, "attacked run").success());
     let s = summary(&out);
     assert_eq!(s["steps_done"], 30, "{s}");
