@@ -341,10 +341,24 @@ impl RunNamespace {
 
     /// Clean every run namespace under `/tmp/dyncoop` whose processes are all dead
     /// (left behind by crashed or killed runs). Returns how many were removed.
+    ///
+    /// A namespace changed within the last [`STALE_AFTER`] is left alone: a run that is
+    /// starting has its folder before its first node, and removing it then made that
+    /// run's service creation fail (`UnableToCreateServiceTag`, seen with tests starting
+    /// runs side by side).
     pub fn clean_stale_runs() -> usize {
         let mut removed = 0;
         if let Ok(entries) = std::fs::read_dir("/tmp/dyncoop") {
             for e in entries.flatten() {
+                let recent = e
+                    .metadata()
+                    .and_then(|m| m.modified())
+                    // A time in the future counts as recent.
+                    .map(|t| t.elapsed().map_or(true, |age| age < STALE_AFTER))
+                    .unwrap_or(true);
+                if recent {
+                    continue;
+                }
                 let ns = Self::from_prefix(&e.file_name().to_string_lossy());
                 if matches!(ns.clean_dead_nodes(), Ok((_, 0))) {
                     ns.remove_all();
@@ -368,6 +382,10 @@ impl RunNamespace {
         let _ = std::fs::remove_dir_all(&self.root);
     }
 }
+
+/// How long a namespace folder must stay unchanged before [`RunNamespace::clean_stale_runs`]
+/// may take it for a dead run's.
+pub const STALE_AFTER: Duration = Duration::from_secs(30);
 
 /// Most agents of a process run. Every service may have a subscriber per agent (the limits
 /// are static), so the shared memory a run reserves grows with the square of its agents;
@@ -747,5 +765,23 @@ mod tests {
         );
         drop(ep);
         ns.remove_all();
+    }
+
+    /// A namespace without live nodes is a dead run's only once it has stayed unchanged
+    /// for a while: one that was just made (a run starting) is left alone.
+    #[test]
+    fn only_namespaces_unchanged_for_a_while_are_taken_for_dead_runs_works() {
+        let ns = RunNamespace::for_run(0x5ea1_0000 ^ u64::from(std::process::id()), 1);
+        ns.private_root().unwrap();
+        let root = std::path::Path::new(&ns.root);
+        RunNamespace::clean_stale_runs();
+        assert!(root.exists(), "a namespace just made was removed");
+        let old = std::time::SystemTime::now() - 2 * STALE_AFTER;
+        std::fs::File::open(root)
+            .unwrap()
+            .set_modified(old)
+            .unwrap();
+        RunNamespace::clean_stale_runs();
+        assert!(!root.exists(), "a dead run's namespace was kept");
     }
 }
