@@ -237,7 +237,9 @@ fn sigkill_of_an_agent_is_survived_works() {
 
 #[test]
 fn remove_command_on_a_live_run_works() {
-    let (dir, out, child) = start_run("remove", 10, 3);
+    // Forty steps: the three launcher commands below take a few hundred milliseconds,
+    // which at 25 ms a step were most of a ten-step run (the removal landed at step 6-8).
+    let (dir, out, child) = start_run("remove", 40, 3);
     let file = dir.join("scenario.toml");
     // An agent the run does not have is refused at once, naming it.
     let bad = launcher(&["remove", "--run", out.to_str().unwrap(), "99"])
@@ -267,7 +269,7 @@ fn remove_command_on_a_live_run_works() {
     let from = ev["step"].as_u64().unwrap() as u32;
     let r = rows(&out);
     assert!(r.iter().filter(|(_, a)| *a == 5).all(|(st, _)| *st < from));
-    assert_eq!(r.iter().filter(|(_, a)| *a == 1).count(), 10);
+    assert_eq!(r.iter().filter(|(_, a)| *a == 1).count(), 40);
 }
 
 #[test]
@@ -689,6 +691,10 @@ fn hostile_messages_are_dropped_works() {
 #[test]
 fn kill_during_a_pending_removal_is_survived_works() {
     let (_dir, out, child) = start_run("pending", 12, 4);
+    // Stopped, agent 2 holds up the step under way, so its removal (from the next step)
+    // is still pending when it is killed. Without the stop the removal took effect within
+    // a step (25 ms), mostly before the kill.
+    signal(&out, "agent-2", "-STOP");
     let rm = launcher(&["remove", "--run", out.to_str().unwrap(), "2"])
         .spawn()
         .unwrap();
@@ -697,6 +703,7 @@ fn kill_during_a_pending_removal_is_survived_works() {
     let status = wait(child, "launcher run with a pending removal killed");
     assert!(status.success(), "{}", summary(&out));
     let s = summary(&out);
+    assert_eq!(s["failures"][0]["agent"], 2, "the kill is a failure: {s}");
     assert_eq!(s["steps_done"], 12, "{s}");
     assert_survivors(&out, &[1, 3, 4, 5], 12);
     assert_no_step_waited_out(&out, &[1, 3, 4, 5]);
