@@ -12,27 +12,17 @@
 //!
 //! Every message carries a sequence number in its Zenoh attachment, so that one that
 //! arrives both live and from the history is delivered once.
-//!
-//! Zenoh can lose a message on a route that changes under it: in tests, right after a
-//! remote agent joined, the plant's first measurement reached the new agent but none of
-//! the others, and the run stood still (everyone alive, nobody solving). So a receiver
-//! also repairs from the history: at once when a peer's sequence numbers skip one, and
-//! while it waits on a peer silent for [`RECOVER_AFTER`].
 
 use crate::ipc::IpcError;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::{Arc, Condvar, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 /// Messages an endpoint keeps for subscribers that come later (as the shared-memory
 /// publishers' history).
 pub const HISTORY: usize = 8;
-
-/// Silence of a peer after which a waiting receiver fetches its history again (and at
-/// most this often per peer): a lost message then costs this long, not the run.
-pub const RECOVER_AFTER: Duration = Duration::from_secs(1);
 
 /// How an endpoint reaches the run's Zenoh network.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -98,12 +88,6 @@ struct Inbox {
     woken: bool,
     /// Endpoints whose liveliness token vanished, not yet reported.
     departed: Vec<String>,
-    /// Peers whose sequence numbers skipped one: a message was lost.
-    gaps: BTreeSet<String>,
-    /// When each peer's last new message arrived.
-    heard: BTreeMap<String, Instant>,
-    /// When each peer's history was last asked for.
-    asked: BTreeMap<String, Instant>,
 }
 
 type Shared = Arc<(Mutex<Inbox>, Condvar)>;
@@ -112,8 +96,7 @@ type Shared = Arc<(Mutex<Inbox>, Condvar)>;
 /// `ZBytes` share the sent buffer, so keeping them copies nothing.
 type History = Arc<Mutex<VecDeque<(u64, zenoh::bytes::ZBytes)>>>;
 
-/// Deliver a message unless it came already; returns whether it was new.
-fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) -> bool {
+fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
     let (m, cv) = &**shared;
     let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
     let seen = inbox.seen.entry(peer.to_string()).or_default();
@@ -121,24 +104,17 @@ fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) -> bool {
     // anything older than the oldest kept was delivered already.
     let full = seen.len() >= 4 * HISTORY;
     if full && seen.first().is_some_and(|&f| seq < f) {
-        return false;
+        return;
     }
-    // Consecutive per sender: a jump past the newest seen means one in between was lost.
-    let skipped = seen.last().is_some_and(|&newest| seq > newest + 1);
     if !seen.insert(seq) {
-        return false;
+        return;
     }
     while seen.len() > 4 * HISTORY {
         seen.pop_first();
     }
-    if skipped {
-        inbox.gaps.insert(peer.to_string());
-    }
-    inbox.heard.insert(peer.to_string(), Instant::now());
     inbox.items.push_back((peer.to_string(), seq, bytes));
     inbox.woken = true;
     cv.notify_all();
-    true
 }
 
 fn seq_of(attachment: Option<&zenoh::bytes::ZBytes>) -> Option<u64> {
@@ -265,28 +241,12 @@ impl ZenohLink {
             .session
             .declare_subscriber(format!("{}/data/{peer}", self.key))
             .callback(move |s| match seq_of(s.attachment()) {
-                Some(seq) => {
-                    push(&sh, &who, seq, s.payload().to_bytes().into_owned());
-                }
+                Some(seq) => push(&sh, &who, seq, s.payload().to_bytes().into_owned()),
                 None => tracing::warn!(peer = %who, "zenoh sample without a sequence number"),
             })
             .wait()
             .map_err(zerr("zenoh subscriber"))?;
         self.subscribers.insert(peer.to_string(), sub);
-        let now = Instant::now();
-        {
-            let (m, _) = &*self.shared;
-            let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
-            inbox.heard.insert(peer.to_string(), now);
-            inbox.asked.insert(peer.to_string(), now);
-        }
-        self.fetch_history(peer, false)
-    }
-
-    /// Ask `peer`'s queryable for its last messages; they arrive as if live (duplicates
-    /// are dropped by their sequence numbers). A `repair` that brings a message not seen
-    /// before is logged: it was lost on the way.
-    fn fetch_history(&self, peer: &str, repair: bool) -> Result<(), IpcError> {
         let sh = self.shared.clone();
         let who = peer.to_string();
         self.session
@@ -294,9 +254,7 @@ impl ZenohLink {
             .callback(move |reply| {
                 if let Ok(s) = reply.result() {
                     if let Some(seq) = seq_of(s.attachment()) {
-                        if push(&sh, &who, seq, s.payload().to_bytes().into_owned()) && repair {
-                            tracing::warn!(peer = %who, seq, "a lost message came from the history");
-                        }
+                        push(&sh, &who, seq, s.payload().to_bytes().into_owned());
                     }
                 }
             })
@@ -311,7 +269,15 @@ impl ZenohLink {
     /// Publish `bytes`. Its receivers need no wake: their subscriber's callback wakes
     /// them.
     pub fn send(&mut self, bytes: Vec<u8>) -> Result<(), IpcError> {
-        let bytes = self.remember(bytes);
+        self.seq += 1;
+        let bytes = zenoh::bytes::ZBytes::from(bytes);
+        {
+            let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
+            if h.len() == HISTORY {
+                h.pop_front();
+            }
+            h.push_back((self.seq, bytes.clone()));
+        }
         self.session
             .put(&self.publisher, bytes)
             .attachment(self.seq.to_le_bytes().to_vec())
@@ -320,18 +286,6 @@ impl ZenohLink {
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .map_err(zerr("zenoh put"))
-    }
-
-    /// Number `bytes` with the next sequence number and keep them in the history.
-    fn remember(&mut self, bytes: Vec<u8>) -> zenoh::bytes::ZBytes {
-        self.seq += 1;
-        let bytes = zenoh::bytes::ZBytes::from(bytes);
-        let mut h = self.history.lock().unwrap_or_else(|e| e.into_inner());
-        if h.len() == HISTORY {
-            h.pop_front();
-        }
-        h.push_back((self.seq, bytes.clone()));
-        bytes
     }
 
     /// Stop hearing `peer`.
@@ -378,40 +332,7 @@ impl ZenohLink {
             .unwrap_or_else(|e| e.into_inner());
         let woken = inbox.woken || !inbox.items.is_empty();
         inbox.woken = false;
-        drop(inbox);
-        self.recover();
         woken
-    }
-
-    /// Fetch the history of peers with a gap, and of peers silent for [`RECOVER_AFTER`]
-    /// (not asked within it either).
-    fn recover(&self) {
-        let now = Instant::now();
-        let due: Vec<String> = {
-            let (m, _) = &*self.shared;
-            let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
-            let gaps = std::mem::take(&mut inbox.gaps);
-            let since = |t: Option<&Instant>| t.map_or(Duration::MAX, |t| now - *t);
-            let due: Vec<String> = self
-                .subscribers
-                .keys()
-                .filter(|p| {
-                    gaps.contains(*p)
-                        || (since(inbox.heard.get(*p)) >= RECOVER_AFTER
-                            && since(inbox.asked.get(*p)) >= RECOVER_AFTER)
-                })
-                .cloned()
-                .collect();
-            for p in &due {
-                inbox.asked.insert(p.clone(), now);
-            }
-            due
-        };
-        for peer in due {
-            if let Err(e) = self.fetch_history(&peer, true) {
-                tracing::warn!(peer = %peer, error = %e, "could not fetch a peer's history");
-            }
-        }
     }
 }
 
@@ -448,89 +369,4 @@ fn config(spec: &ZenohSpec) -> Result<zenoh::Config, IpcError> {
     set(&mut c, "scouting/multicast/enabled", "false")?;
     set(&mut c, "scouting/gossip/enabled", "false")?;
     Ok(c)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn free_port() -> u16 {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-        l.local_addr().unwrap().port()
-    }
-
-    /// A router ("plant") and a client ("agent-1") that hears it, in a run of their own.
-    fn pair(tag: &str) -> (ZenohLink, ZenohLink) {
-        let at = format!("tcp/127.0.0.1:{}", free_port());
-        let key = format!("dyncoop/test-{tag}-{}", std::process::id());
-        let listen = ZenohSpec::Router {
-            listen: vec![at.clone()],
-        };
-        let plant = ZenohLink::new(key.clone(), &listen, "plant").unwrap();
-        let connect = ZenohSpec::Client { connect: vec![at] };
-        let mut agent = ZenohLink::new(key, &connect, "agent-1").unwrap();
-        agent.connect("plant").unwrap();
-        (plant, agent)
-    }
-
-    /// Wait (as a process does) until `n` messages arrived or a minute passed.
-    fn receive(link: &mut ZenohLink, n: usize) -> Vec<Vec<u8>> {
-        let until = Instant::now() + Duration::from_secs(60);
-        let mut got = Vec::new();
-        while got.len() < n && Instant::now() < until {
-            link.wait(Duration::from_millis(100));
-            link.drain(&mut |peer, b| {
-                assert_eq!(peer, "plant");
-                got.push(b.to_vec());
-            });
-        }
-        got
-    }
-
-    /// A message that never went out live (kept in the history only, as if its route lost
-    /// it) reaches a receiver waiting on its silent sender.
-    #[test]
-    fn a_lost_message_of_a_silent_sender_is_fetched_from_its_history_works() {
-        let (mut plant, mut agent) = pair("silent");
-        plant.remember(b"measurement".to_vec());
-        assert_eq!(receive(&mut agent, 1), [b"measurement".to_vec()]);
-    }
-
-    /// A lost message between two delivered ones is fetched when the second shows the
-    /// gap, and each message is delivered once.
-    #[test]
-    fn a_gap_in_the_sequence_numbers_is_filled_from_the_history_works() {
-        let (mut plant, mut agent) = pair("gap");
-        plant.send(b"first".to_vec()).unwrap();
-        assert_eq!(receive(&mut agent, 1), [b"first".to_vec()]);
-        plant.remember(b"lost".to_vec());
-        plant.send(b"third".to_vec()).unwrap();
-        let mut got = receive(&mut agent, 2);
-        got.sort();
-        assert_eq!(got, [b"lost".to_vec(), b"third".to_vec()]);
-        // Nothing comes twice, however often the history is fetched again (the sender is
-        // silent now: twice at least within this wait).
-        assert!(receive_for(&mut agent, 3 * RECOVER_AFTER).is_empty());
-    }
-
-    /// Everything that arrives within `d`.
-    fn receive_for(link: &mut ZenohLink, d: Duration) -> Vec<Vec<u8>> {
-        let until = Instant::now() + d;
-        let mut got = Vec::new();
-        while Instant::now() < until {
-            link.wait(Duration::from_millis(100));
-            link.drain(&mut |_, b| got.push(b.to_vec()));
-        }
-        got
-    }
-
-    #[test]
-    fn push_marks_a_skipped_sequence_number_works() {
-        let shared: Shared = Arc::default();
-        push(&shared, "agent-2", 10, vec![]);
-        push(&shared, "agent-2", 11, vec![]);
-        assert!(shared.0.lock().unwrap().gaps.is_empty());
-        push(&shared, "agent-2", 13, vec![]);
-        assert!(shared.0.lock().unwrap().gaps.contains("agent-2"));
-    }
 }
