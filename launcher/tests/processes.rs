@@ -573,7 +573,10 @@ fn recording_writes_a_readable_mcap_works() {
 fn hostile_messages_are_dropped_works() {
     use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
     use dyncoop_protocol::{Actuation, Control, Measurement, Message, Payload};
-    let (file, dir) = light_scenario("hostile", 30, false);
+    // Sixty steps (1.5 s at 25 ms a step): the attacker's connections take up to 0.7 s to
+    // open on a loaded machine, and the attack must still cover many steps.
+    const STEPS: u32 = 60;
+    let (file, dir) = light_scenario("hostile", STEPS, false);
     run(&file, &dir.join("clean"), &[]);
     let out = dir.join("attacked");
     let mut child = run_cmd(&file, &out).spawn().unwrap();
@@ -632,7 +635,7 @@ fn hostile_messages_are_dropped_works() {
         let done = std::fs::read_to_string(out.join("steps.jsonl"))
             .map(|t| t.lines().count() as u32)
             .unwrap_or(0);
-        if done >= 28 || child.try_wait().unwrap().is_some() {
+        if done + 2 >= STEPS || child.try_wait().unwrap().is_some() {
             break;
         }
         for step in [done, done + 1] {
@@ -671,7 +674,7 @@ fn hostile_messages_are_dropped_works() {
     );
     assert!(wait(child, "attacked run").success());
     let s = summary(&out);
-    assert_eq!(s["steps_done"], 30, "{s}");
+    assert_eq!(s["steps_done"], STEPS, "{s}");
     // Counted per sending service: the forged measurements and actuation on the plant's,
     // the Shutdowns and short actuation on agent 2's, the secret-less Shutdowns on the
     // launcher's.
