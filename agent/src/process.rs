@@ -50,11 +50,17 @@ const FRESH_SLICE: Duration = Duration::from_millis(5);
 /// How long after subscribing to a new neighbour waits use [`FRESH_SLICE`].
 const FRESH_FOR: Duration = Duration::from_secs(2);
 
-/// Whether `c` must interrupt the solve of step `in_progress`.
-fn interrupts(c: &Control, in_progress: Option<u32>) -> bool {
-    match from_step(c) {
+/// Whether `c` must interrupt the solve of step `in_progress` in epoch `epoch`.
+///
+/// Only a shutdown or a newer epoch in force by that step does. The start signal (epoch
+/// 0) may come after the first measurement (over Zenoh the plant's and the launcher's
+/// messages take their own ways), and a stale topology can come again from a history:
+/// both used to interrupt the step, which nothing then solved again, and the run stood
+/// still with every process alive.
+fn interrupts(c: &Control, in_progress: Option<u32>, epoch: u32) -> bool {
+    match c.opens() {
         None => true,
-        Some(from) => in_progress.is_none_or(|s| from <= s),
+        Some((e, from)) => e > epoch && in_progress.is_none_or(|s| from <= s),
     }
 }
 
@@ -258,7 +264,7 @@ impl Transport for IpcTransport {
             if self
                 .controls
                 .iter()
-                .any(|c| interrupts(c, self.in_progress))
+                .any(|c| interrupts(c, self.in_progress, self.epoch))
             {
                 return Err(TransportError::Interrupted);
             }
@@ -508,4 +514,33 @@ fn solve<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyncoop_protocol::TopologyCause;
+
+    fn topology(epoch: u32, from_step: u32) -> Control {
+        Control::Topology {
+            epoch,
+            from_step,
+            neighbours: vec![(1, vec![2]), (2, vec![1])],
+            cause: TopologyCause::Start,
+        }
+    }
+
+    /// Seen over Zenoh: step 0's measurement came before the start signal, and the
+    /// signal interrupted the step, which nothing solved again.
+    #[test]
+    fn only_a_shutdown_or_a_newer_epoch_interrupts_a_step_works() {
+        // The start signal (epoch 0) during step 0 of epoch 0, and a stale topology.
+        assert!(!interrupts(&topology(0, 0), Some(0), 0));
+        assert!(!interrupts(&topology(1, 3), Some(5), 1));
+        // A new epoch in force by the step under way, or later; and a shutdown.
+        assert!(interrupts(&topology(1, 0), Some(0), 0));
+        assert!(!interrupts(&topology(2, 6), Some(5), 1));
+        assert!(interrupts(&topology(2, 6), None, 1));
+        assert!(interrupts(&Control::Shutdown, Some(5), 1));
+    }
 }
