@@ -362,7 +362,8 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         if let Some(c) = tr.controls.pop_front() {
             match &c {
                 Control::Shutdown => return Ok(()),
-                Control::Topology { .. } if !started => {
+                // Only the start signal itself: a later topology is adopted below.
+                Control::Topology { epoch: 0, .. } if !started => {
                     // Epoch 0 from the launcher: everyone is connected, go.
                     started = true;
                 }
