@@ -351,7 +351,6 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     tr.send_to(&hello(0, 0, Payload::Ready), &["launcher"])?;
     // The step being solved: its measurement and the solver state at its start.
     let mut current: Option<(u32, SVector<f64, NX>, SolverState)> = None;
-    let mut started = false;
     let mut deferred: Vec<Control> = Vec::new();
     // The step of a measurement put back until its epoch's control arrives: controls for
     // later steps wait for it, as they wait for a step under way.
@@ -362,11 +361,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
         if let Some(c) = tr.controls.pop_front() {
             match &c {
                 Control::Shutdown => return Ok(()),
-                // Only the start signal itself: a later topology is adopted below.
-                Control::Topology { epoch: 0, .. } if !started => {
-                    // Epoch 0 from the launcher: everyone is connected, go.
-                    started = true;
-                }
+                // The start signal (epoch 0) is the agent's own epoch: `adopt` ignores it.
                 Control::Topology { from_step, .. } | Control::SwitchTask { from_step, .. } => {
                     let step = current.as_ref().map(|(s, _, _)| *s).or(awaiting);
                     if step.is_some_and(|s| *from_step > s) {
