@@ -8,7 +8,7 @@
 //! records steps `FROM..STEPS` only (the run still starts at step 0).
 
 use dyncoop_agent::active_set::ActiveSetWithFallback;
-use dyncoop_agent::qp::RecordedSetup;
+use dyncoop_agent::qp::{QpBackend, QpWork, RecordedSetup};
 use dyncoop_protocol::Scenario;
 use std::time::Instant;
 
@@ -40,14 +40,71 @@ fn replay(file: &str) -> anyhow::Result<()> {
     for rec in &log[..start] {
         rec.replay(&mut qp, |_| {});
     }
+    let work = qp.work();
     let t = Instant::now();
     let (solves, failed) = replay_steps(&log[start..], &mut qp);
+    let secs = t.elapsed().as_secs_f64();
+    let work = qp.work() - work;
     println!(
-        "{} setups, {solves} solves ({failed} unusable) after the first step in {:.3} s",
+        "{} setups, {solves} solves ({failed} unusable) after the first step in {secs:.3} s: \
+         {} factorizations, {} back-substitutions",
         log.len() - start,
-        t.elapsed().as_secs_f64()
+        work.factorizations,
+        work.solves,
     );
+    // Where the back-substitutions go: solves by their iteration count (1 is the same
+    // working set, refined; more went through the multiplier loop).
+    let mut by_iters: std::collections::BTreeMap<u32, (usize, u64, u64)> = Default::default();
+    // Again from the same state, solve by solve.
+    let mut qp = ActiveSetWithFallback::new();
+    for rec in &log[..start] {
+        rec.replay(&mut qp, |_| {});
+    }
+    for rec in &log[start..] {
+        let mut last = qp.work();
+        let mut rows: Vec<(u32, QpWork)> = Vec::new();
+        replay_each(rec, &mut qp, &mut last, &mut rows);
+        for (it, w) in rows {
+            let e = by_iters.entry(it).or_default();
+            e.0 += 1;
+            e.1 += w.factorizations;
+            e.2 += w.solves;
+        }
+    }
+    println!("iterations  solves  factorizations/solve  back-substitutions/solve");
+    for (it, (count, f, s)) in by_iters {
+        println!(
+            "{it:>10}  {count:>6}  {:>20.2}  {:>24.2}",
+            f as f64 / count as f64,
+            s as f64 / count as f64
+        );
+    }
     Ok(())
+}
+
+/// Replay one setup and note, per solve, its iterations and the work since the last.
+fn replay_each(
+    rec: &RecordedSetup,
+    qp: &mut ActiveSetWithFallback,
+    last: &mut QpWork,
+    rows: &mut Vec<(u32, QpWork)>,
+) {
+    if let Some(s) = &rec.active_set {
+        qp.set_active_set(s.clone());
+    }
+    if let Some(y) = &rec.multipliers {
+        qp.set_multipliers(y);
+    }
+    if qp.setup(&rec.data).is_err() {
+        return;
+    }
+    for q in &rec.solves {
+        qp.update_q(q);
+        let sol = qp.solve();
+        let now = qp.work();
+        rows.push((sol.iterations, now - *last));
+        *last = now;
+    }
 }
 
 #[inline(never)]
