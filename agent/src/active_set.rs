@@ -39,6 +39,18 @@
 //! the multipliers and the penalty are kept; across steps the caller shifts the working
 //! set by one stage.
 //!
+//! **Working-set changes at one back-substitution.** Where the working set does change (the
+//! five satellites' middle agents in their opening phase: about 90 changes in the first
+//! QP of an outer iteration), the inner method's right-hand side depends on the working
+//! set only through the fixed variables' values, and affinely, so `K₀⁻¹ r` is solved once
+//! per multiplier estimate and kept up to date through the changes (`Core::step_solve`).
+//! A step is then only the border's combination, unrefined: it only has to find its
+//! blocking bound. A step that is not blocked is refined before its multipliers decide
+//! anything, except a drop of a multiplier that is wrong by far more than an unrefined
+//! step's error; steps that run straight back into the bound just freed are refined, and
+//! a variable fixed twice in one inner solve makes every later step of that solve refined,
+//! so the method keeps the termination of its exact form.
+//!
 //! **Linear algebra.** `K₀ = [P̃ Ãᵀ; Ã −μI]` is the equilibrated, regularized KKT matrix
 //! with the working set `W₀` of the last factorization eliminated (rows and columns of
 //! fixed variables replaced by identity rows), factored by QDLDL. `μ` is the penalty `M` in
@@ -74,6 +86,10 @@ const MIN_PROGRESS: f64 = 0.1;
 const TOL_PRIMAL: f64 = 1e-9;
 /// A multiplier has the wrong sign beyond this fraction of `1 + ‖q‖∞`.
 const TOL_DUAL: f64 = 1e-10;
+/// How many times [`TOL_DUAL`] a multiplier of an unrefined inner step must be wrong by
+/// to be dropped without refining the step first (the unrefined solves' relative error
+/// is 1e-7..1e-5).
+const CLEAR_DROP: f64 = 1e4;
 /// Refinement stops at this relative residual of the (regularized) KKT system. The
 /// multiplier loop's solves only steer the working set (ratio tests, multiplier signs);
 /// its answer is certified against the exact KKT conditions, and polished by the outer
@@ -106,7 +122,7 @@ const TOL_EQ_FLOOR: f64 = 1e-13;
 /// A same-set residual within this factor of the floor its setup stalled at is at the floor.
 const FLOOR_SLACK: f64 = 2.0;
 /// The floor remembered is at most this factor above the targets.
-const FLOOR_CAP: f64 = 10.0;
+const FLOOR_CAP: f64 = 100.0;
 /// Multiplier updates at most; a solve still certified there is returned.
 const MAX_OUTER: u32 = 60;
 
@@ -234,6 +250,13 @@ struct Core {
     fresh: FreshScratch,
     /// [`Core::inner`]'s point before each solve.
     x_prev: Vec<f64>,
+    /// [`Core::inner_from`]'s flags of the variables it has fixed.
+    fixed_in_call: Vec<bool>,
+    /// `K₀⁻¹ r` for the right-hand side `r` of [`Core::fresh_rhs`] at the current
+    /// working set and `ŷ` (see [`Core::inner_from`]), kept up to date through its
+    /// changes; valid while `step_at` is the factorization count.
+    step_s: Vec<f64>,
+    step_at: Option<u32>,
     /// Pattern of the last setup's `P` upper triangle, and for each entry of the full `P`
     /// its index there.
     p_upper_pattern: (Vec<usize>, Vec<usize>),
@@ -314,7 +337,7 @@ struct RefineScratch {
     res_y: Vec<f64>,
 }
 
-/// The right-hand side [`Core::fresh_solve`] builds; `x_fix` and `px` are zeroed first,
+/// The right-hand side [`Core::fresh_rhs`] builds; `x_fix` and `px` are zeroed first,
 /// `rx` and `ry` written in full.
 #[derive(Default)]
 struct FreshScratch {
@@ -758,6 +781,11 @@ impl Core {
     /// zeros at fixed rows of `K₀`) and border right-hand side `t`; `r` becomes the solution.
     fn bordered_solve(&mut self, r: &mut [f64], t: &mut [f64]) -> Result<(), Fail> {
         self.k0_solve(r);
+        self.border_solve(r, t)
+    }
+
+    /// [`Core::bordered_solve`] once `r` holds `K₀⁻¹ r`.
+    fn border_solve(&self, r: &mut [f64], t: &mut [f64]) -> Result<(), Fail> {
         if self.items.is_empty() {
             return Ok(());
         }
@@ -790,57 +818,62 @@ impl Core {
         dx: &mut [f64],
         y: &mut [f64],
     ) -> Result<(), Fail> {
-        let (n, m) = (self.n, self.m);
         let mut r = std::mem::take(&mut self.work);
-        r.resize(n + m, 0.0);
-        for ((rk, &v), &s0) in r[..n].iter_mut().zip(&rx[..n]).zip(&self.st0[..n]) {
-            *rk = if s0 == FREE { v } else { 0.0 };
-        }
-        r[n..n + m].copy_from_slice(ry);
+        self.masked_rhs(rx, ry, &mut r);
         let mut t = std::mem::take(&mut self.work_border);
-        t.clear();
-        t.extend(self.items.iter().map(|&it| match it {
-            Item::Fix(_) => 0.0,
-            Item::Release(i) => rx[i],
-        }));
+        self.border_rhs(|i| rx[i], &mut t);
         let res = self.bordered_solve(&mut r, &mut t);
         if res.is_ok() {
-            let (st, st0) = (&self.st[..n], &self.st0[..n]);
-            for (k, d) in dx[..n].iter_mut().enumerate() {
-                *d = if st[k] == FREE && st0[k] == FREE {
-                    r[k]
-                } else {
-                    0.0
-                };
-            }
-            for (a, &it) in self.items.iter().enumerate() {
-                if let Item::Release(i) = it {
-                    dx[i] = t[a];
-                }
-            }
-            y.copy_from_slice(&r[n..n + m]);
+            self.split_solution(&r, &t, dx, y);
         }
         self.work = r;
         self.work_border = t;
         res
     }
 
+    /// `K₀`'s right-hand side for `(rx, ry)`: zero at rows fixed in `K₀`.
+    fn masked_rhs(&self, rx: &[f64], ry: &[f64], r: &mut Vec<f64>) {
+        let (n, m) = (self.n, self.m);
+        r.resize(n + m, 0.0);
+        for ((rk, &v), &s0) in r[..n].iter_mut().zip(&rx[..n]).zip(&self.st0[..n]) {
+            *rk = if s0 == FREE { v } else { 0.0 };
+        }
+        r[n..n + m].copy_from_slice(&ry[..m]);
+    }
+
+    /// The border's right-hand side: zero for a fixed variable, `rx_i` for a released one.
+    fn border_rhs(&self, rx: impl Fn(usize) -> f64, t: &mut Vec<f64>) {
+        t.clear();
+        t.extend(self.items.iter().map(|&it| match it {
+            Item::Fix(_) => 0.0,
+            Item::Release(i) => rx(i),
+        }));
+    }
+
+    /// The step `dx` (zero on fixed variables) and multipliers `y` from a bordered solve's
+    /// `(r, t)`.
+    fn split_solution(&self, r: &[f64], t: &[f64], dx: &mut [f64], y: &mut [f64]) {
+        let (n, m) = (self.n, self.m);
+        let (st, st0) = (&self.st[..n], &self.st0[..n]);
+        for (k, d) in dx[..n].iter_mut().enumerate() {
+            *d = if st[k] == FREE && st0[k] == FREE {
+                r[k]
+            } else {
+                0.0
+            };
+        }
+        for (a, &it) in self.items.iter().enumerate() {
+            if let Item::Release(i) = it {
+                dx[i] = t[a];
+            }
+        }
+        y[..m].copy_from_slice(&r[n..n + m]);
+    }
+
     /// Solve the regularized KKT system of the working set,
     /// `P_FF dx_F + A_Fᵀ y = rx_F`, `A_F dx_F − M y = ry`, by the bordered solve and
     /// iterative refinement (which recovers the digits the border's Schur complement and
     /// the factors lose).
-    fn kkt_solve(&mut self, rx: &[f64], ry: &[f64]) -> Result<(Vec<f64>, Vec<f64>), Fail> {
-        match self.kkt_solve_refined(rx, ry) {
-            // A border that has made the Schur complement ill-conditioned loses digits that
-            // refinement cannot win back; the factorization of the current set has none.
-            Err(Fail::Numerical(_)) if !self.items.is_empty() => {
-                self.refactor()?;
-                self.kkt_solve_refined(rx, ry)
-            }
-            r => r,
-        }
-    }
-
     fn kkt_solve_refined(&mut self, rx: &[f64], ry: &[f64]) -> Result<(Vec<f64>, Vec<f64>), Fail> {
         let (n, m) = (self.n, self.m);
         let mut dx = vec![0.0; n];
@@ -974,9 +1007,10 @@ impl Core {
         }
     }
 
-    /// The minimizer of the inner problem for multiplier estimate `ŷ` on the working set's
-    /// manifold, with its multipliers `y = ŷ + M⁻¹(Ax − b)`.
-    fn fresh_solve(&mut self, yhat: &[f64]) -> Result<(), Fail> {
+    /// The right-hand side of the working set's system for multiplier estimate `ŷ`, into
+    /// `self.fresh`: the fixed variables' values `x_fix`, `rx = −q − P x_fix` and
+    /// `ry = b − M ŷ − A x_fix`.
+    fn fresh_rhs(&mut self, yhat: &[f64]) {
         let n = self.n;
         let FreshScratch {
             mut x_fix,
@@ -1008,13 +1042,128 @@ impl Core {
                 }
             }
         }
-        let solved = self.kkt_solve(&rx, &ry);
-        if let Ok((dx, _)) = &solved {
-            for k in 0..n {
-                self.x[k] = x_fix[k] + dx[k];
+        self.fresh = FreshScratch { x_fix, px, rx, ry };
+    }
+
+    /// The value a variable is held at: its bound if fixed, else 0.
+    fn fix_value(&self, k: usize) -> f64 {
+        match self.st[k] {
+            FREE => 0.0,
+            side => self.bound(k, side),
+        }
+    }
+
+    /// The minimizer of the inner problem for multiplier estimate `ŷ` on the working set's
+    /// manifold, with its multipliers `y = ŷ + M⁻¹(Ax − b)`, from one bordered solve
+    /// without refinement (a step's ratio test needs no more; [`Core::refine_fresh`]
+    /// refines an unblocked one).
+    ///
+    /// The right-hand side `r` of `K₀` depends on the working set only through `x_fix`,
+    /// and affinely: fixing a variable free in `K₀` at `β` subtracts `β` times `K₀`'s own
+    /// column, so `K₀⁻¹ r` loses `β e_k`; a variable fixed in `K₀` and released adds `β`
+    /// times its border column `V`, whose `K₀⁻¹ V` the border keeps ([`Core::shift_rhs`]).
+    /// So `K₀⁻¹ r` is one back-substitution per `ŷ` and factorization, not one per step,
+    /// and a working-set change costs the border's own back-substitution alone.
+    fn step_solve(&mut self, yhat: &[f64]) -> Result<(), Fail> {
+        let n = self.n;
+        for attempt in 0..2 {
+            if self.step_at != Some(self.factorizations) {
+                self.fresh_rhs(yhat);
+                let mut sv = std::mem::take(&mut self.step_s);
+                self.masked_rhs(&self.fresh.rx, &self.fresh.ry, &mut sv);
+                self.k0_solve(&mut sv);
+                self.step_s = sv;
+                self.step_at = Some(self.factorizations);
+            }
+            let mut r = std::mem::take(&mut self.work);
+            r.clear();
+            r.extend_from_slice(&self.step_s);
+            let mut t = std::mem::take(&mut self.work_border);
+            self.border_rhs(|i| self.released_rx(i), &mut t);
+            let res = self.border_solve(&mut r, &mut t);
+            if res.is_ok() {
+                let mut dx = std::mem::take(&mut self.fresh.px);
+                let mut y = std::mem::take(&mut self.y);
+                dx.resize(n, 0.0);
+                self.split_solution(&r, &t, &mut dx, &mut y);
+                for k in 0..n {
+                    self.x[k] = self.fix_value(k) + dx[k];
+                }
+                self.fresh.px = dx;
+                self.y = y;
+            }
+            self.work = r;
+            self.work_border = t;
+            match res {
+                Err(Fail::Numerical(_)) if attempt == 0 && !self.items.is_empty() => {
+                    self.refactor()?
+                }
+                r => return r,
             }
         }
-        self.fresh = FreshScratch { x_fix, px, rx, ry };
+        unreachable!("the second attempt returns")
+    }
+
+    /// `rx_i = −q_i − (P x_fix)_i` of the current working set.
+    fn released_rx(&self, i: usize) -> f64 {
+        let mut px = 0.0;
+        for (j, v) in self.p.col(i) {
+            px += v * self.fix_value(j);
+        }
+        -self.q[i] - px
+    }
+
+    /// `x_fix_k` moves by `delta` (variable `k` fixed or freed): keep `K₀⁻¹ r` of
+    /// [`Core::step_solve`] up to date. For a variable fixed in `K₀` this needs its
+    /// `Release` item, so it is called while the item exists (before the toggle that
+    /// removes it, after the one that adds it).
+    fn shift_rhs(&mut self, k: usize, delta: f64) {
+        if self.step_at != Some(self.factorizations) {
+            return;
+        }
+        if self.st0[k] == FREE {
+            self.step_s[k] -= delta;
+        } else if let Some(a) = self
+            .items
+            .iter()
+            .position(|&it| matches!(it, Item::Release(i) if i == k))
+        {
+            for (s, z) in self.step_s.iter_mut().zip(&self.z[a]) {
+                *s -= delta * z;
+            }
+        } else {
+            self.step_at = None;
+        }
+    }
+
+    /// Refine the last [`Core::step_solve`] (same working set) to [`TOL_REFINE`] from
+    /// where it stands, and take its bound multipliers.
+    fn refine_fresh(&mut self, yhat: &[f64]) -> Result<(), Fail> {
+        let n = self.n;
+        self.fresh_rhs(yhat);
+        let fresh = std::mem::take(&mut self.fresh);
+        // Free variables have `x_fix = 0`, so `x` is their step exactly; fixed ones have
+        // none.
+        let dx: Vec<f64> = (0..n)
+            .map(|k| if self.st[k] == FREE { self.x[k] } else { 0.0 })
+            .collect();
+        let y = self.y.clone();
+        let mut sc = std::mem::take(&mut self.refine);
+        let mut solved = self.refine_from(&fresh.rx, &fresh.ry, dx, y, &mut sc);
+        self.refine = sc;
+        if matches!(solved, Err(Fail::Numerical(_))) && !self.items.is_empty() {
+            // A border that has made the Schur complement ill-conditioned loses digits that
+            // refinement cannot win back; the factorization of the current set has none.
+            solved = self
+                .refactor()
+                .and_then(|()| self.kkt_solve_refined(&fresh.rx, &fresh.ry));
+        }
+        if let Ok((dx, _)) = &solved {
+            for k in 0..n {
+                self.x[k] = fresh.x_fix[k] + dx[k];
+            }
+        }
+        self.fresh = fresh;
         self.y = solved?.1;
         self.update_mu();
         Ok(())
@@ -1190,6 +1339,13 @@ impl Core {
             if !rel.is_finite() {
                 break;
             }
+            // Once corrected, the point has moved as far as it will: a working set it
+            // clearly leaves (a multiplier or a bound wrong by far more than the
+            // remaining residual can change) is not optimal, and refining on would only
+            // confirm it (two back-substitutions of every failed attempt).
+            if it > 0 && rel <= TOL_ACCEPT && self.clearly_not_optimal(&sc) {
+                break;
+            }
             // At the target, or at the round-off floor (a correction gained < 10×). Within
             // one setup the floor hardly moves: once a solve has stalled at it, a residual
             // within twice that is taken at once instead of paying one more correction to
@@ -1265,6 +1421,23 @@ impl Core {
         }
         self.scratch = sc;
         done
+    }
+
+    /// Whether the current point, with the bound multipliers of the residual in `sc`,
+    /// violates a bound or a multiplier's sign by [`CLEAR_DROP`] times its tolerance.
+    fn clearly_not_optimal(&self, sc: &Scratch) -> bool {
+        let n = self.n;
+        let tol_d = CLEAR_DROP * self.tol_dual();
+        let (xs, st, lb, ub) = (&self.x[..n], &self.st[..n], &self.lb[..n], &self.ub[..n]);
+        let (scale, g, aty) = (&self.scale[..n], &sc.g[..n], &sc.aty[..n]);
+        (0..n).any(|k| {
+            if st[k] == FREE {
+                let tol = CLEAR_DROP * TOL_PRIMAL * scale[k];
+                xs[k] > ub[k] + tol || xs[k] < lb[k] - tol
+            } else {
+                (st[k] as f64) * -(g[k] + aty[k]) < -tol_d
+            }
+        })
     }
 
     /// The proximal method of multipliers from the current point, working set and
@@ -1396,22 +1569,49 @@ impl Core {
     /// every working set it forms is admissible.
     fn inner(&mut self, yhat: &[f64], max_changes: u32) -> Result<(), Fail> {
         let mut x_prev = std::mem::take(&mut self.x_prev);
-        let result = self.inner_from(yhat, max_changes, &mut x_prev);
+        let mut fixed = std::mem::take(&mut self.fixed_in_call);
+        fixed.clear();
+        fixed.resize(self.n, false);
+        let result = self.inner_from(yhat, max_changes, &mut x_prev, &mut fixed);
         self.x_prev = x_prev;
+        self.fixed_in_call = fixed;
         result
     }
 
-    /// [`Core::inner`] with the vector that holds the point before each solve.
+    /// [`Core::inner`] with the vector that holds the point before each solve, and one
+    /// flag per variable for whether this call has fixed it.
     fn inner_from(
         &mut self,
         yhat: &[f64],
         max_changes: u32,
         x_prev: &mut Vec<f64>,
+        fixed: &mut [bool],
     ) -> Result<(), Fail> {
         let n = self.n;
+        // Each manifold minimizer is first solved without refinement: most of them are
+        // cut short by a bound, which that accuracy finds, and only an unblocked one is
+        // refined (and tested again) before its multipliers are read.
+        self.step_at = None;
+        let (mut stale, mut refined) = (true, false);
+        // The variable the last change freed: a step that at once runs back into its bound
+        // may be the unrefined solve's round-off against a small multiplier, and taking it
+        // would undo the change (and cycle).
+        let mut freed: Option<usize> = None;
+        // A variable fixed twice in one call means the unrefined steps may be going round
+        // in circles (they have at the smallest penalty, whose factors lose the most
+        // digits): from then on every step is refined, which the method's termination
+        // rests on.
+        let mut exact = false;
         loop {
-            x_prev.clone_from(&self.x);
-            self.fresh_solve(yhat)?;
+            if stale {
+                x_prev.clone_from(&self.x);
+                self.step_solve(yhat)?;
+                (stale, refined) = (false, false);
+                if exact {
+                    self.refine_fresh(yhat)?;
+                    refined = true;
+                }
+            }
             // Ratio test along x_prev → manifold minimizer; ties go to the lowest index.
             let mut alpha = 1.0;
             let mut block: Option<(usize, Status)> = None;
@@ -1440,16 +1640,30 @@ impl Core {
                 }
             }
             if let Some((k, side)) = block {
+                if !refined && (alpha == 0.0 || freed == Some(k)) {
+                    self.refine_fresh(yhat)?;
+                    refined = true;
+                    continue;
+                }
+                freed = None;
+                exact |= std::mem::replace(&mut fixed[k], true);
                 self.count_change(max_changes)?;
                 for i in 0..n {
                     self.x[i] = x_prev[i] + alpha * (self.x[i] - x_prev[i]);
                 }
                 self.x[k] = self.bound(k, side);
                 self.st[k] = side;
+                self.shift_rhs(k, self.x[k]);
                 self.toggle(k)?;
+                stale = true;
                 continue;
             }
             // At the manifold minimizer: optimal unless a multiplier has the wrong sign.
+            // Unrefined multipliers decide a drop only when they are wrong by far more
+            // than the unrefined solve's error; termination and close calls are refined.
+            if !refined {
+                self.update_mu();
+            }
             let tol = self.tol_dual();
             let mut worst: Option<(usize, f64)> = None;
             for k in 0..n {
@@ -1458,12 +1672,21 @@ impl Core {
                     worst = Some((k, v));
                 }
             }
+            if !refined && worst.is_none_or(|(_, v)| v > -CLEAR_DROP * tol) {
+                self.refine_fresh(yhat)?;
+                refined = true;
+                continue;
+            }
             let Some((k, _)) = worst else {
                 return Ok(());
             };
             self.count_change(max_changes)?;
+            let held = self.fix_value(k);
             self.st[k] = FREE;
             self.toggle(k)?;
+            self.shift_rhs(k, -held);
+            freed = Some(k);
+            stale = true;
         }
     }
 

@@ -245,7 +245,13 @@ fn quadrotors_short_in_process_works() {
 
 /// Restructuring must not change a number: the first five in-process steps of the short
 /// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
-/// (last regenerated when the linearization took each curved argument's Jacobian column
+/// (last regenerated when the active-set method's steps between working-set changes were
+/// no longer refined, each solved from one back-substitution per multiplier estimate
+/// kept up to date through the changes, and a same-set solve took a round-off floor up
+/// to 1e-12: the same optima to round-off, reached by other operations. That moved the
+/// middle satellite's thrust, where its cost is flat, by up to 1.2e-3 N of its ±0.237 N
+/// and its radius by 1.5 mm; the narrow path by ≤ 1.1e-12, the quadrotors by ≤ 6e-15.
+/// Before that, when the linearization took each curved argument's Jacobian column
 /// from its hyper-dual pass instead of a dual pass of its own: the same derivative,
 /// rounded differently in divisions, 1e-16 relative; the residuals are unchanged. That
 /// moved the middle satellites' thrust by up to 1.3e-4 N of its ±0.237 N, where their
