@@ -261,7 +261,8 @@ fn dev_shm_bytes() -> u64 {
 
 /// Every agent's QP calls over closed-loop steps `from..steps` of satellite scenario `s`
 /// (the plant in the loop, as `launcher run --in-process`, from step 0), recorded through
-/// the default backend ([`dyncoop_agent::qp::Recording`]), in the scenario's agent order.
+/// the default backend ([`dyncoop_agent::qp::Recording`]), in the scenario's agent order,
+/// with its removal events applied (a removed agent's log stops at its removal).
 /// The `qp_replay` benchmark and example replay them. Only the recorded steps are kept, so
 /// a late phase of a long run fits in memory.
 pub fn record_satellite_qps(
@@ -286,15 +287,34 @@ pub fn record_satellite_qps(
         })
         .collect();
     let mut team = dyncoop_agent::team::Team::new(solvers, std::time::Duration::from_secs(600));
+    // Recorded per agent of the scenario, in its order; a removed agent's log stops.
     let dir = std::env::temp_dir().join(format!("dyncoop-qp-record-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, s, &dir)?;
     let scaling = setup.model.scaling;
+    let deadline = std::time::Duration::from_secs(600);
+    let mut alive: std::collections::BTreeSet<_> = s.agent_ids().into_iter().collect();
+    let mut epoch = 0u32;
     for t in 0..steps {
         if t <= from {
             for l in &logs {
                 l.lock().expect("recording lock").clear();
             }
+        }
+        // The scenario's removals, as the in-process run applies them (the deorbit).
+        let gone: Vec<_> = s
+            .events
+            .iter()
+            .filter(|e| e.step == t)
+            .flat_map(|e| e.remove.iter().copied())
+            .collect();
+        if !gone.is_empty() {
+            epoch += 1;
+            for id in &gone {
+                alive.remove(id);
+                plant.remove(*id);
+            }
+            team.remove(&gone, epoch, &s.topology(&alive), deadline);
         }
         let states = plant.states().clone();
         let x0: Vec<SVector<f64, 4>> = team
