@@ -2013,6 +2013,8 @@ pub struct ActiveSetWithFallback {
     reference: ClarabelQp,
     reference_ready: bool,
     data: QpData,
+    /// `data.q` lags the fast backend's linear term (see `update_q`).
+    q_stale: bool,
     mode: Mode,
 }
 
@@ -2040,6 +2042,7 @@ impl QpBackend for ActiveSetWithFallback {
     fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
         validate(data)?;
         self.data.clone_from(data);
+        self.q_stale = false;
         self.reference_ready = false;
         self.mode = Mode::Fast;
         self.fast_ready = match self.fast.setup(data) {
@@ -2052,9 +2055,15 @@ impl QpBackend for ActiveSetWithFallback {
         Ok(())
     }
 
+    /// A set-up fast backend keeps the linear term, and `data.q` takes it only when
+    /// Clarabel is needed: one copy of `q` fewer per solve.
     fn update_q(&mut self, q: &[f64]) {
-        self.data.q.copy_from_slice(q);
-        self.fast.update_q(q);
+        if self.fast_ready {
+            self.fast.update_q(q);
+            self.q_stale = true;
+        } else {
+            self.data.q.copy_from_slice(q);
+        }
     }
 
     fn solve(&mut self) -> QpSolution {
@@ -2065,6 +2074,9 @@ impl QpBackend for ActiveSetWithFallback {
                 return sol;
             }
             tracing::debug!(status = ?sol.status, "active-set QP failed; solving it with Clarabel");
+        }
+        if std::mem::take(&mut self.q_stale) {
+            self.data.q.copy_from_slice(&self.fast.q_full);
         }
         let reseed = self.mode == Mode::Fast;
         self.mode = if self.mode == Mode::Fast {
