@@ -851,8 +851,8 @@ pub struct RecordedSetup {
 
 impl RecordedSetup {
     /// Give `qp` this setup's calls in their order and solve each recorded linear term;
-    /// `each` sees every solution.
-    pub fn replay(&self, qp: &mut dyn QpBackend, mut each: impl FnMut(&QpSolution)) {
+    /// `each` sees every solution, with the backend's work counters after it.
+    pub fn replay(&self, qp: &mut dyn QpBackend, mut each: impl FnMut(&QpSolution, QpWork)) {
         if let Some(s) = &self.active_set {
             qp.set_active_set(s.clone());
         }
@@ -864,7 +864,8 @@ impl RecordedSetup {
         }
         for q in &self.solves {
             qp.update_q(q);
-            each(&qp.solve());
+            let sol = qp.solve();
+            each(&sol, qp.work());
         }
     }
 }

@@ -178,11 +178,11 @@ fn qp_replay(c: &mut Criterion) {
                 for _ in 0..iters {
                     let mut qp = ActiveSetWithFallback::new();
                     for rec in &log[..start] {
-                        rec.replay(&mut qp, |_| {});
+                        rec.replay(&mut qp, |_, _| {});
                     }
                     let t = Instant::now();
                     for rec in &log[start..] {
-                        rec.replay(&mut qp, |sol| assert!(sol.status.usable()));
+                        rec.replay(&mut qp, |sol, _| assert!(sol.status.usable()));
                     }
                     total += t.elapsed() / (STEPS - 1);
                 }

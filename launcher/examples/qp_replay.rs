@@ -8,7 +8,7 @@
 //! records steps `FROM..STEPS` only (the run still starts at step 0).
 
 use dyncoop_agent::active_set::ActiveSetWithFallback;
-use dyncoop_agent::qp::{QpBackend, QpWork, RecordedSetup};
+use dyncoop_agent::qp::{QpBackend, RecordedSetup};
 use dyncoop_protocol::Scenario;
 use std::time::Instant;
 
@@ -38,7 +38,7 @@ fn replay(file: &str) -> anyhow::Result<()> {
         .map_or(log.len(), |p| p + 1);
     let mut qp = ActiveSetWithFallback::new();
     for rec in &log[..start] {
-        rec.replay(&mut qp, |_| {});
+        rec.replay(&mut qp, |_, _| {});
     }
     let work = qp.work();
     let t = Instant::now();
@@ -58,18 +58,18 @@ fn replay(file: &str) -> anyhow::Result<()> {
     // Again from the same state, solve by solve.
     let mut qp = ActiveSetWithFallback::new();
     for rec in &log[..start] {
-        rec.replay(&mut qp, |_| {});
+        rec.replay(&mut qp, |_, _| {});
     }
+    let mut last = qp.work();
     for rec in &log[start..] {
-        let mut last = qp.work();
-        let mut rows: Vec<(u32, QpWork)> = Vec::new();
-        replay_each(rec, &mut qp, &mut last, &mut rows);
-        for (it, w) in rows {
-            let e = by_iters.entry(it).or_default();
+        rec.replay(&mut qp, |sol, now| {
+            let e = by_iters.entry(sol.iterations).or_default();
+            let w = now - last;
             e.0 += 1;
             e.1 += w.factorizations;
             e.2 += w.solves;
-        }
+            last = now;
+        });
     }
     println!("iterations  solves  factorizations/solve  back-substitutions/solve");
     for (it, (count, f, s)) in by_iters {
@@ -82,36 +82,11 @@ fn replay(file: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Replay one setup and note, per solve, its iterations and the work since the last.
-fn replay_each(
-    rec: &RecordedSetup,
-    qp: &mut ActiveSetWithFallback,
-    last: &mut QpWork,
-    rows: &mut Vec<(u32, QpWork)>,
-) {
-    if let Some(s) = &rec.active_set {
-        qp.set_active_set(s.clone());
-    }
-    if let Some(y) = &rec.multipliers {
-        qp.set_multipliers(y);
-    }
-    if qp.setup(&rec.data).is_err() {
-        return;
-    }
-    for q in &rec.solves {
-        qp.update_q(q);
-        let sol = qp.solve();
-        let now = qp.work();
-        rows.push((sol.iterations, now - *last));
-        *last = now;
-    }
-}
-
 #[inline(never)]
 fn replay_steps(log: &[RecordedSetup], qp: &mut ActiveSetWithFallback) -> (usize, usize) {
     let (mut solves, mut failed) = (0usize, 0usize);
     for rec in log {
-        rec.replay(qp, |sol| {
+        rec.replay(qp, |sol, _| {
             solves += 1;
             failed += usize::from(!sol.status.usable());
         });

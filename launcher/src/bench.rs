@@ -302,20 +302,9 @@ pub fn record_satellite_qps(
             }
         }
         // The scenario's removals, as the in-process run applies them (the deorbit).
-        let gone: Vec<_> = s
-            .events
-            .iter()
-            .filter(|e| e.step == t)
-            .flat_map(|e| e.remove.iter().copied())
-            .collect();
-        if !gone.is_empty() {
-            epoch += 1;
-            for id in &gone {
-                alive.remove(id);
-                plant.remove(*id);
-            }
-            team.remove(&gone, epoch, &s.topology(&alive), deadline);
-        }
+        crate::apply_removals(
+            s, t, &mut alive, &mut epoch, &mut plant, &mut team, deadline,
+        );
         let states = plant.states().clone();
         let x0: Vec<SVector<f64, 4>> = team
             .ids()

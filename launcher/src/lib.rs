@@ -179,6 +179,38 @@ fn closed_loop(
     )
 }
 
+/// The scenario's removals at step `t`, applied to an in-process team and its plant: the
+/// agents leave `alive`, the plant and the team, and the rest get the next topology
+/// epoch. Returns the removed agents (none: nothing changed).
+pub(crate) fn apply_removals<M, const NX: usize, const NU: usize>(
+    s: &Scenario,
+    t: u32,
+    alive: &mut BTreeSet<AgentId>,
+    epoch: &mut u32,
+    plant: &mut dyncoop_plant_sim::Plant<M, NX, NU>,
+    team: &mut Team<M, NX, NU>,
+    deadline: Duration,
+) -> Vec<AgentId>
+where
+    M: dyncoop_dynamics::Dynamics<NX, NU> + Clone + Send + Sync,
+{
+    let gone: Vec<AgentId> = s
+        .events
+        .iter()
+        .filter(|e| e.step == t)
+        .flat_map(|e| e.remove.iter().copied())
+        .collect();
+    if !gone.is_empty() {
+        *epoch += 1;
+        for id in &gone {
+            alive.remove(id);
+            plant.remove(*id);
+        }
+        team.remove(&gone, *epoch, &s.topology(alive), deadline);
+    }
+    gone
+}
+
 fn closed_loop_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     setup: &Setup<M, NX, NU>,
     s: &Scenario,
@@ -197,19 +229,10 @@ fn closed_loop_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     let (c, mut epoch) = (&s.constraints, 0u32);
     let progress = progress::Progress::new(steps, opts.progress);
     for t in 0..steps {
-        let gone: Vec<AgentId> = s
-            .events
-            .iter()
-            .filter(|e| e.step == t)
-            .flat_map(|e| e.remove.iter().copied())
-            .collect();
+        let gone = apply_removals(
+            s, t, &mut alive, &mut epoch, &mut plant, &mut team, deadline,
+        );
         if !gone.is_empty() {
-            epoch += 1;
-            for id in &gone {
-                alive.remove(id);
-                plant.remove(*id);
-            }
-            team.remove(&gone, epoch, &s.topology(&alive), deadline);
             summary.events.push(EventRecord {
                 step: t,
                 kind: "remove".into(),
