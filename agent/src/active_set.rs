@@ -1080,7 +1080,10 @@ impl Core {
             r.extend_from_slice(&self.step_s);
             let mut t = std::mem::take(&mut self.work_border);
             self.border_rhs(|i| self.released_rx(i), &mut t);
-            let res = self.border_solve(&mut r, &mut t);
+            let mut res = self.border_solve(&mut r, &mut t);
+            if res.is_ok() && !r.iter().chain(t.iter()).all(|v| v.is_finite()) {
+                res = Err(Fail::Numerical("non-finite step"));
+            }
             if res.is_ok() {
                 let mut dx = std::mem::take(&mut self.fresh.px);
                 let mut y = std::mem::take(&mut self.y);
@@ -1351,6 +1354,11 @@ impl Core {
             // within twice that is taken at once instead of paying one more correction to
             // find the same floor (in the five satellites' middle phase every same-set
             // solve stalled there, at twice the back-substitutions).
+            // A residual at the floor but above what certifies (`TOL_EQ_FLOOR`, which a
+            // floor remembered near the cap allows) ends the attempt uncertified: one
+            // more correction would not get below the floor, and the multiplier loop
+            // runs at once (letting it try cost 1.4 % more back-substitutions over the
+            // paper's first 260 steps).
             let at_target = stat <= TOL_STAT_DONE.max(FLOOR_SLACK * self.floor.0)
                 && eq <= TOL_EQ_DONE.max(FLOOR_SLACK * self.floor.1);
             if at_target || rel > MIN_PROGRESS * last {
