@@ -286,13 +286,12 @@ pub fn record_satellite_qps(
             v.with_backend(Box::new(Recording::new(fast, l.clone())))
         })
         .collect();
-    let mut team = dyncoop_agent::team::Team::new(solvers, std::time::Duration::from_secs(600));
-    // Recorded per agent of the scenario, in its order; a removed agent's log stops.
+    let deadline = std::time::Duration::from_secs(600);
+    let mut team = dyncoop_agent::team::Team::new(solvers, deadline);
     let dir = std::env::temp_dir().join(format!("dyncoop-qp-record-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let (mut plant, _csv) = dyncoop_plant_sim::plant_of(setup.model.model, s, &dir)?;
     let scaling = setup.model.scaling;
-    let deadline = std::time::Duration::from_secs(600);
     let mut alive: std::collections::BTreeSet<_> = s.agent_ids().into_iter().collect();
     let mut epoch = 0u32;
     for t in 0..steps {
