@@ -1400,14 +1400,9 @@ impl Core {
             let (g, aty) = (&sc.g[..n], &sc.aty[..n]);
             for k in 0..n {
                 let x = xs[k];
-                if st[k] == FREE {
-                    mu[k] = 0.0;
-                    let tol = TOL_PRIMAL * scale[k];
-                    done &= x <= ub[k] + tol && x >= lb[k] - tol;
-                } else {
-                    mu[k] = -(g[k] + aty[k]);
-                    done &= (st[k] as f64) * mu[k] >= -tol_d;
-                }
+                mu[k] = if st[k] == FREE { 0.0 } else { -(g[k] + aty[k]) };
+                let tol_p = TOL_PRIMAL * scale[k];
+                done &= !breaks(st[k], x, (lb[k], ub[k]), tol_p, mu[k], tol_d);
                 inside &= x >= lb[k] && x <= ub[k];
             }
         }
@@ -1439,12 +1434,8 @@ impl Core {
         let (xs, st, lb, ub) = (&self.x[..n], &self.st[..n], &self.lb[..n], &self.ub[..n]);
         let (scale, g, aty) = (&self.scale[..n], &sc.g[..n], &sc.aty[..n]);
         (0..n).any(|k| {
-            if st[k] == FREE {
-                let tol = CLEAR_DROP * TOL_PRIMAL * scale[k];
-                xs[k] > ub[k] + tol || xs[k] < lb[k] - tol
-            } else {
-                (st[k] as f64) * -(g[k] + aty[k]) < -tol_d
-            }
+            let tol_p = CLEAR_DROP * TOL_PRIMAL * scale[k];
+            breaks(st[k], xs[k], (lb[k], ub[k]), tol_p, -(g[k] + aty[k]), tol_d)
         })
     }
 
@@ -1705,6 +1696,19 @@ impl Core {
         } else {
             Ok(())
         }
+    }
+}
+
+/// Whether a variable breaks the optimality of its working set beyond the tolerances: a
+/// free one lies outside its bounds by more than `tol_p`, a fixed one's bound multiplier
+/// `mu` has the wrong sign by more than `tol_d`.
+#[inline(always)]
+fn breaks(st: Status, x: f64, (lb, ub): (f64, f64), tol_p: f64, mu: f64, tol_d: f64) -> bool {
+    if st == FREE {
+        !(x <= ub + tol_p && x >= lb - tol_p)
+    } else {
+        let signed = (st as f64) * mu;
+        signed.is_nan() || signed < -tol_d
     }
 }
 
@@ -2021,8 +2025,6 @@ pub struct ActiveSetWithFallback {
     reference: ClarabelQp,
     reference_ready: bool,
     data: QpData,
-    /// `data.q` lags the fast backend's linear term (see `update_q`).
-    q_stale: bool,
     mode: Mode,
 }
 
@@ -2050,7 +2052,6 @@ impl QpBackend for ActiveSetWithFallback {
     fn setup(&mut self, data: &QpData) -> Result<(), QpSetupError> {
         validate(data)?;
         self.data.clone_from(data);
-        self.q_stale = false;
         self.reference_ready = false;
         self.mode = Mode::Fast;
         self.fast_ready = match self.fast.setup(data) {
@@ -2068,7 +2069,6 @@ impl QpBackend for ActiveSetWithFallback {
     fn update_q(&mut self, q: &[f64]) {
         if self.fast_ready {
             self.fast.update_q(q);
-            self.q_stale = true;
         } else {
             self.data.q.copy_from_slice(q);
         }
@@ -2083,7 +2083,7 @@ impl QpBackend for ActiveSetWithFallback {
             }
             tracing::debug!(status = ?sol.status, "active-set QP failed; solving it with Clarabel");
         }
-        if std::mem::take(&mut self.q_stale) {
+        if self.fast_ready {
             self.data.q.copy_from_slice(&self.fast.q_full);
         }
         let reseed = self.mode == Mode::Fast;
