@@ -119,8 +119,10 @@ fn tight_clarabel() -> ClarabelQp {
 /// by both backends. Tolerances are the issue's: equality residual ≤ 1e-9, bound violation
 /// ≤ 1e-12 of the width, stationarity ≤ 1e-9 relative, objective within 1e-9 of Clarabel's
 /// (tight tolerance) once Clarabel's ~1e-10 equality residual is priced by the exact
-/// multipliers. `SCEN=satellites.toml` runs the paper's horizon (minutes, and see the
-/// README's known limits).
+/// multipliers. `SCEN=satellites.toml` runs the paper's horizon: there Clarabel's priced
+/// objective is up to 1.9e-7 *above* the active-set one (a KKT point of residuals 1e-14
+/// and 3e-11; by weak duality no point within the bounds prices lower than the optimum),
+/// so for other scenarios only the excess over Clarabel's is bounded.
 #[test]
 fn active_set_matches_clarabel_on_satellite_qps_works() {
     let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
@@ -150,7 +152,10 @@ fn active_set_matches_clarabel_on_satellite_qps_works() {
     assert!(st.worst_eq <= 1e-9, "{st:?}");
     assert!(st.worst_bound <= 1e-12, "{st:?}");
     assert!(st.worst_stat <= 1e-9, "{st:?}");
-    assert!(st.worst_obj <= 1e-9, "{st:?}");
+    assert!(st.max_obj_excess <= 1e-9, "{st:?}");
+    if name == "satellites_short.toml" {
+        assert!(st.worst_obj <= 1e-9, "{st:?}");
+    }
 }
 
 /// Records the QPs of real steps (active-set backend driving) and replays each agent's
