@@ -35,12 +35,9 @@
 //! previous solution with the regularized factors (`Core::same_set_solve`), is 0.7–0.9
 //! back-substitutions on average (a settled consensus needs none), and when its bounds and
 //! multiplier signs hold it is the answer (98 % of the paper's satellite QPs). Only
-//! otherwise does the method of multipliers above run. On one working set the KKT point
-//! is affine in `q`, so the refinement starts from the combination of the last solves'
-//! changes that best fits the new `Δq` (`Secant`): where the consensus still moves (the
-//! survivors' re-spacing), one correction then reaches round-off where it took two.
-//! Across outer iterations the matrices change but the working set, the multipliers and
-//! the penalty are kept; across steps the caller shifts the working set by one stage.
+//! otherwise does the method of multipliers above run. Across outer iterations the matrices change but the working set,
+//! the multipliers and the penalty are kept; across steps the caller shifts the working
+//! set by one stage.
 //!
 //! **Working-set changes at one back-substitution.** Where the working set does change (the
 //! five satellites' middle agents in their opening phase: about 90 changes in the first
@@ -275,8 +272,6 @@ struct Core {
     /// this setup stalled above the targets (zero if none did): see
     /// [`Core::same_set_solve`].
     floor: (f64, f64),
-    /// The last same-set solves' changes, to start the next one (see [`Secant`]).
-    secant: Secant,
 }
 
 /// The largest entries of a KKT residual ([`Core::exact_residual`]) and the sizes of
@@ -1245,24 +1240,6 @@ impl Core {
         self.with_equality_part(sc, stat, scale)
     }
 
-    /// [`Core::exact_residual`] from its terms `g`, `aty` and `ax` already in `sc`.
-    fn residual_of_parts(&self, sc: &mut Scratch) -> Residual {
-        let n = self.n;
-        let (mut scale, mut stat) = (1.0f64, 0.0f64);
-        let (sg, saty, srx, st) = (&sc.g[..n], &sc.aty[..n], &mut sc.rx[..n], &self.st[..n]);
-        for k in 0..n {
-            let (g, aty) = (sg[k], saty[k]);
-            let rx = if st[k] == FREE { -(g + aty) } else { 0.0 };
-            srx[k] = rx;
-            scale = scale.max(g.abs().max(aty.abs()));
-            stat = stat.max(rx.abs());
-        }
-        for ((ry, &ax), &b) in sc.ry.iter_mut().zip(&sc.ax).zip(&self.b) {
-            *ry = b - ax;
-        }
-        self.with_equality_part(sc, stat, scale)
-    }
-
     /// `Residual` from its stationarity part and the equality residual `ry` (with `ax`)
     /// already in `sc`.
     fn with_equality_part(&self, sc: &Scratch, stat: f64, scale: f64) -> Residual {
@@ -1346,51 +1323,19 @@ impl Core {
         let carry = std::mem::take(&mut self.carry);
         if !carry {
             self.clip();
-            self.secant.clear();
         }
+        let mut carried = carry && self.carry_q.len() == n;
         let mut sc = std::mem::take(&mut self.scratch);
         sc.resize(n, m);
         sc.x0.copy_from_slice(&self.x);
         sc.y0.copy_from_slice(&self.y);
-        let mut first = None;
-        // Whether the point has moved from the carried one (else its change is no sample
-        // of the solution map).
-        let mut moved = false;
-        if carry && self.carry_q.len() == n {
-            let r = self.carried_residual(&mut sc);
-            let (stat, eq) = (r.stat / r.scale, r.eq / r.bscale);
-            if self.at_target(stat, eq) {
-                first = Some(r);
-            } else if self
-                .secant
-                .predict(&self.q, &self.carry_q, &mut self.x, &mut self.y, &mut sc)
-            {
-                // Its residual, moved by the same combination of the changes' residual
-                // terms: a pass over the stored changes instead of over `P` and `A`.
-                // Kept only if it starts closer than the previous solution, and never
-                // taken as the answer without a fresh residual (so that no estimate
-                // builds on another).
-                let p = self.residual_of_parts(&mut sc);
-                let rel = (p.stat / p.scale).max(p.eq / p.bscale);
-                if rel >= stat.max(eq) {
-                    self.x.copy_from_slice(&sc.x0);
-                    self.y.copy_from_slice(&sc.y0);
-                } else {
-                    moved = true;
-                    if !self.at_target(p.stat / p.scale, p.eq / p.bscale) {
-                        first = Some(p);
-                    }
-                }
-            } else {
-                first = Some(r);
-            }
-        }
         let mut last = f64::INFINITY;
         let mut done = false;
         for it in 0..=MAX_REFINE {
-            let r = match first.take() {
-                Some(r) => r,
-                None => self.exact_residual(&mut sc),
+            let r = if std::mem::take(&mut carried) {
+                self.carried_residual(&mut sc)
+            } else {
+                self.exact_residual(&mut sc)
             };
             let (stat, eq) = (r.stat / r.scale, r.eq / r.bscale);
             let rel = stat.max(eq);
@@ -1414,7 +1359,8 @@ impl Core {
             // more correction would not get below the floor, and the multiplier loop
             // runs at once (letting it try cost 1.4 % more back-substitutions over the
             // paper's first 260 steps).
-            let at_target = self.at_target(stat, eq);
+            let at_target = stat <= TOL_STAT_DONE.max(FLOOR_SLACK * self.floor.0)
+                && eq <= TOL_EQ_DONE.max(FLOOR_SLACK * self.floor.1);
             if at_target || rel > MIN_PROGRESS * last {
                 done = stat <= TOL_KKT && eq <= TOL_EQ_FLOOR;
                 if done && !at_target {
@@ -1442,7 +1388,6 @@ impl Core {
             for (y, dy) in self.y[..m].iter_mut().zip(&sc.dy[..m]) {
                 *y += dy;
             }
-            moved = true;
         }
         // Whether every variable lies within its bounds exactly (not only to tolerance).
         let mut inside = true;
@@ -1470,13 +1415,6 @@ impl Core {
             }
         }
         if done {
-            let (q, q0) = (&self.q, &self.carry_q);
-            if carry && moved {
-                self.secant
-                    .push((q, q0), (&self.x, &sc.x0), (&self.y, &sc.y0), &sc);
-            } else {
-                self.secant.anchor(q, &sc);
-            }
             self.outer = 1;
             self.carry = true;
             self.carry_q.clone_from(&self.q);
@@ -1486,12 +1424,6 @@ impl Core {
         }
         self.scratch = sc;
         done
-    }
-
-    /// Whether relative residuals are at the same-set targets, or at this setup's floor.
-    fn at_target(&self, stat: f64, eq: f64) -> bool {
-        stat <= TOL_STAT_DONE.max(FLOOR_SLACK * self.floor.0)
-            && eq <= TOL_EQ_DONE.max(FLOOR_SLACK * self.floor.1)
     }
 
     /// Whether the current point, with the bound multipliers of the residual in `sc`,
@@ -1787,175 +1719,6 @@ struct Anderson {
     /// Last inputs' residuals `f = G(ŷ) − ŷ` and outputs `G(ŷ)`, weighted.
     f: Vec<Vec<f64>>,
     g: Vec<Vec<f64>>,
-}
-
-/// Changes [`Secant`] keeps (one gave 80–95 % of three's savings on the satellites'
-/// recorded QPs; six saved a few percent more back-substitutions, for more passes).
-const SECANT_DEPTH: usize = 3;
-
-/// A start for the same-set solve from the last ones. On one working set the KKT point is
-/// affine in `q`, so the changes `(Δq, Δx, Δy)` between consecutive certified solves are
-/// exact samples of that map; inside ADMM the next `Δq` lies mostly in the span of the
-/// last few (the iteration converges along a few slow modes), and the same combination of
-/// their `Δx, Δy` predicts its step. In the survivors' re-spacing the first residual falls
-/// from ~1e-6 to 1e-8..1e-10, below what one correction needs to reach round-off: a
-/// same-set solve there took 1.69 back-substitutions, and takes 1.21. The residual terms
-/// `Px`, `Aᵀy`, `Ax` are linear in the point, so their changes are kept too and the
-/// predicted point's residual costs no pass over `P` and `A`.
-#[derive(Default)]
-struct Secant {
-    changes: Vec<Change>,
-    /// `gram[i][j] = Δq_i · Δq_j`.
-    gram: [[f64; SECANT_DEPTH]; SECANT_DEPTH],
-    /// `Px`, `Aᵀy`, `Ax` at the last certified point; valid while `anchored`.
-    px: Vec<f64>,
-    aty: Vec<f64>,
-    ax: Vec<f64>,
-    anchored: bool,
-}
-
-/// One change between certified solves of one working set: of `q`, of the point and of
-/// the residual's terms.
-#[derive(Default)]
-struct Change {
-    dq: Vec<f64>,
-    dx: Vec<f64>,
-    dy: Vec<f64>,
-    dpx: Vec<f64>,
-    daty: Vec<f64>,
-    dax: Vec<f64>,
-}
-
-impl Secant {
-    fn clear(&mut self) {
-        self.changes.clear();
-        self.anchored = false;
-    }
-
-    /// Take the residual terms of the certified point in `sc` (for `q`) as the start of
-    /// the next change.
-    fn anchor(&mut self, q: &[f64], sc: &Scratch) {
-        let n = q.len();
-        self.px.clear();
-        self.px.extend(sc.g[..n].iter().zip(q).map(|(g, q)| g - q));
-        self.aty.clone_from(&sc.aty);
-        self.ax.clone_from(&sc.ax);
-        self.anchored = true;
-    }
-
-    /// Keep the change from the anchored point (`q0`, `x0`, `y0`) to the certified one
-    /// (`q`, `x`, `y`) whose residual terms are in `sc`, and anchor there; the oldest
-    /// change goes when [`SECANT_DEPTH`] are kept.
-    fn push(
-        &mut self,
-        (q, q0): (&[f64], &[f64]),
-        (x, x0): (&[f64], &[f64]),
-        (y, y0): (&[f64], &[f64]),
-        sc: &Scratch,
-    ) {
-        if !self.anchored {
-            self.anchor(q, sc);
-            return;
-        }
-        // The oldest change's vectors are reused for the new one.
-        let mut c = if self.changes.len() == SECANT_DEPTH {
-            for i in 1..SECANT_DEPTH {
-                for j in 1..SECANT_DEPTH {
-                    self.gram[i - 1][j - 1] = self.gram[i][j];
-                }
-            }
-            self.changes.remove(0)
-        } else {
-            Change::default()
-        };
-        let diff = |out: &mut Vec<f64>, a: &[f64], b: &[f64]| {
-            out.clear();
-            out.extend(a.iter().zip(b).map(|(a, b)| a - b));
-        };
-        let n = q.len();
-        diff(&mut c.dq, q, q0);
-        diff(&mut c.dx, x, x0);
-        diff(&mut c.dy, y, y0);
-        c.dpx.clear();
-        c.dpx.extend(
-            sc.g[..n]
-                .iter()
-                .zip(q)
-                .zip(&self.px)
-                .map(|((g, q), p)| (g - q) - p),
-        );
-        diff(&mut c.daty, &sc.aty, &self.aty);
-        diff(&mut c.dax, &sc.ax, &self.ax);
-        let k = self.changes.len();
-        for (i, other) in self.changes.iter().enumerate() {
-            let v = dot(&other.dq, &c.dq);
-            self.gram[i][k] = v;
-            self.gram[k][i] = v;
-        }
-        self.gram[k][k] = dot(&c.dq, &c.dq);
-        self.changes.push(c);
-        self.anchor(q, sc);
-    }
-
-    /// Move `(x, y)`, and the residual terms `g`, `aty`, `ax` in `sc` (of that point for
-    /// `q`), by the combination of the kept changes whose `Δq` fits `q − q0` best (least
-    /// squares); whether there was one.
-    fn predict(
-        &self,
-        q: &[f64],
-        q0: &[f64],
-        x: &mut [f64],
-        y: &mut [f64],
-        sc: &mut Scratch,
-    ) -> bool {
-        let k = self.changes.len();
-        if k == 0 {
-            return false;
-        }
-        let mut h = DMatrix::<f64>::zeros(k, k);
-        let mut rhs = nalgebra::DVector::<f64>::zeros(k);
-        for (i, c) in self.changes.iter().enumerate() {
-            for j in 0..k {
-                h[(i, j)] = self.gram[i][j];
-            }
-            rhs[i] =
-                c.dq.iter()
-                    .zip(q.iter().zip(q0))
-                    .map(|(d, (a, b))| d * (a - b))
-                    .sum();
-        }
-        // A small ridge for nearly parallel changes.
-        let tr: f64 = (0..k).map(|i| h[(i, i)]).sum();
-        if !(tr > 0.0 && tr.is_finite()) {
-            return false;
-        }
-        for i in 0..k {
-            h[(i, i)] += 1e-12 * tr;
-        }
-        let Some(w) = h.cholesky().map(|f| f.solve(&rhs)) else {
-            return false;
-        };
-        if !w.iter().all(|v| v.is_finite()) {
-            return false;
-        }
-        let axpy = |out: &mut [f64], a: f64, d: &[f64]| {
-            for (o, d) in out.iter_mut().zip(d) {
-                *o += a * d;
-            }
-        };
-        for (c, &wi) in self.changes.iter().zip(w.iter()) {
-            axpy(x, wi, &c.dx);
-            axpy(y, wi, &c.dy);
-            axpy(&mut sc.g, wi, &c.dpx);
-            axpy(&mut sc.aty, wi, &c.daty);
-            axpy(&mut sc.ax, wi, &c.dax);
-        }
-        true
-    }
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(a, b)| a * b).sum()
 }
 
 /// Anderson history length.

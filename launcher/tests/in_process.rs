@@ -245,14 +245,10 @@ fn quadrotors_short_in_process_works() {
 
 /// Restructuring must not change a number: the first five in-process steps of the short
 /// scenarios are byte-identical to the recorded trajectories in `launcher/tests/golden/`
-/// (last regenerated when a same-set solve began from the combination of its last
-/// solves' changes that fits the new `q` (`Secant` in the active-set backend): the same
-/// optima, reached from another start. The middle satellite's thrust moved by up to
-/// 5e-4 N, its radius by 1.8 mm; the other satellites are unchanged, the narrow path moved
-/// by ≤ 7.7e-13, the quadrotors by ≤ 3.8e-13. Before that, when the active-set method's
-/// steps between working-set changes were no longer refined, each solved from one
-/// back-substitution per multiplier estimate kept up to date through the changes, and a
-/// same-set solve took a round-off floor up to 1e-12: the same optima to round-off, reached by other operations. That moved the
+/// (last regenerated when the active-set method's steps between working-set changes were
+/// no longer refined, each solved from one back-substitution per multiplier estimate
+/// kept up to date through the changes, and a same-set solve took a round-off floor up
+/// to 1e-12: the same optima to round-off, reached by other operations. That moved the
 /// middle satellite's thrust, where its cost is flat, by up to 1.2e-3 N of its ±0.237 N
 /// and its radius by 1.5 mm; the narrow path by ≤ 1.1e-12, the quadrotors by ≤ 6e-15.
 /// Before that, when the linearization took each curved argument's Jacobian column
