@@ -123,9 +123,12 @@ fn tight_clarabel() -> ClarabelQp {
 /// objective is up to 1.9e-7 *above* the active-set one (a KKT point of residuals 1e-14
 /// and 3e-11; by weak duality no point within the bounds prices lower than the optimum),
 /// so for other scenarios only the excess over Clarabel's is bounded.
+/// The scenario of both tests unless `SCEN` names another.
+const DEFAULT_SCEN: &str = "satellites_short.toml";
+
 #[test]
 fn active_set_matches_clarabel_on_satellite_qps_works() {
-    let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
+    let name = std::env::var("SCEN").unwrap_or(DEFAULT_SCEN.into());
     let path = format!("{}/../scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
     let s = Scenario::load(std::path::Path::new(&path)).unwrap();
     let setup = satellites::setup(&s);
@@ -153,7 +156,7 @@ fn active_set_matches_clarabel_on_satellite_qps_works() {
     assert!(st.worst_bound <= 1e-12, "{st:?}");
     assert!(st.worst_stat <= 1e-9, "{st:?}");
     assert!(st.max_obj_excess <= 1e-9, "{st:?}");
-    if name == "satellites_short.toml" {
+    if name == DEFAULT_SCEN {
         assert!(st.worst_obj <= 1e-9, "{st:?}");
     }
 }
@@ -165,7 +168,7 @@ fn active_set_matches_clarabel_on_satellite_qps_works() {
 #[ignore = "timing figures, not a check"]
 fn replay_timing() {
     use dyncoop_agent::qp::{RecordedSetup, Recording};
-    let name = std::env::var("SCEN").unwrap_or("satellites_short.toml".into());
+    let name = std::env::var("SCEN").unwrap_or(DEFAULT_SCEN.into());
     let path = format!("{}/../scenarios/{name}", env!("CARGO_MANIFEST_DIR"));
     let s = Scenario::load(std::path::Path::new(&path)).unwrap();
     let setup = satellites::setup(&s);

@@ -275,6 +275,7 @@ pub fn record_satellite_qps(
     use nalgebra::SVector;
     use std::sync::Mutex;
     let setup = dyncoop_agent::kinds::satellites::setup(s);
+    // Recorded per agent of the scenario, in its order; a removed agent's log stops.
     let logs: Vec<Arc<Mutex<Vec<RecordedSetup>>>> =
         (0..s.agents.len()).map(|_| Arc::default()).collect();
     let solvers = setup
