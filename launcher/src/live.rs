@@ -15,7 +15,7 @@
 //! (its queue is bounded), never the run.
 
 use crate::record::{state_names, MESSAGE_SCHEMA, STATE_SCHEMA};
-use dyncoop_protocol::{Message, Payload, Scenario};
+use dyncoop_protocol::{Kind, Message, Payload, Scenario};
 use std::collections::BTreeMap;
 use std::net::{TcpListener, TcpStream};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
@@ -32,17 +32,6 @@ pub const DEFAULT_PORT: u16 = 8765;
 const QUEUE: usize = 4096;
 /// How often a client's thread looks at its queue while the client is silent.
 const POLL: Duration = Duration::from_millis(20);
-
-/// The message kinds, in the order of their channel ids (1, 2, …); `/states` is 0.
-pub const KINDS: [&str; 7] = [
-    "proposal",
-    "consensus",
-    "plan",
-    "measurement",
-    "actuation",
-    "control",
-    "lifecycle",
-];
 
 /// One message for the clients: channel id, log time (ns since the Unix epoch), JSON body.
 type Item = (u32, u64, Arc<Vec<u8>>);
@@ -94,8 +83,9 @@ impl Live {
             return;
         }
         let t = now_ns();
-        let kind = format!("{:?}", m.payload.kind()).to_lowercase();
-        let Some(k) = KINDS.iter().position(|&c| c == kind) else {
+        let kind = m.payload.kind();
+        // Channel ids: `/states` is 0, the kinds follow in the order of `Kind::ALL`.
+        let Some(k) = Kind::ALL.iter().position(|&c| c == kind) else {
             return;
         };
         let body = serde_json::json!({
@@ -103,7 +93,7 @@ impl Live {
             "direction": direction,
             "process": process,
             "peers": peers,
-            "kind": kind,
+            "kind": kind.name(),
             "message": m,
         });
         let mut items = vec![(k as u32 + 1, t, Arc::new(body.to_string().into_bytes()))];
@@ -142,9 +132,9 @@ pub fn advertise() -> serde_json::Value {
         "id": 0, "topic": "/states", "encoding": "json",
         "schemaName": "dyncoop.State", "schema": STATE_SCHEMA, "schemaEncoding": "jsonschema",
     })];
-    for (k, kind) in KINDS.iter().enumerate() {
+    for (k, kind) in Kind::ALL.iter().enumerate() {
         channels.push(serde_json::json!({
-            "id": k + 1, "topic": format!("/{kind}"), "encoding": "json",
+            "id": k + 1, "topic": format!("/{}", kind.name()), "encoding": "json",
             "schemaName": "dyncoop.Message", "schema": MESSAGE_SCHEMA,
             "schemaEncoding": "jsonschema",
         }));

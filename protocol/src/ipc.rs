@@ -88,7 +88,7 @@ impl Recorder {
             "direction": direction,
             "process": self.name,
             "peers": peers,
-            "kind": format!("{:?}", m.payload.kind()).to_lowercase(),
+            "kind": m.payload.kind().name(),
             "message": m,
         });
         let mut text = line.to_string();

@@ -1,7 +1,8 @@
 //! The wire contract of dyncoop: what processes say to each other and how a run is described.
 //!
 //! - [`scenario`]: the scenario file schema (`deny_unknown_fields`) and its validation pass.
-//! - [`messages`]: the messages exchanged between launcher, plant and agents, with a header.
+//! - [`messages`]: the messages exchanged between launcher, plant and agents, grouped by
+//!   direction, with their header and encoding.
 //!
 //! No solver code lives here, so every process can depend on it cheaply.
 #![deny(missing_docs)]
