@@ -4,10 +4,13 @@
 use crate::kinds::{with_kind, Model, Setup, WithKind};
 use crate::solver::{AgentSolver, SolverState};
 use crate::transport::{Transport, TransportError};
-use dyncoop_protocol::agent_name;
-use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
+use dyncoop_protocol::transport::{
+    ConnectError, DropCounter, Endpoint, OpenError, ParentWatch, RunNamespace, SecretError,
+    SendError,
+};
 use dyncoop_protocol::{
-    now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload, Scenario,
+    now_us, Actuation, AgentId, Control, Header, Key, Kind, Measurement, Message, Payload,
+    ProcessName, Scenario,
 };
 use nalgebra::SVector;
 use std::collections::{HashMap, VecDeque};
@@ -37,7 +40,7 @@ pub struct IpcTransport {
     /// agent's service and takes half a deadline of silence for a hang.
     last_sent: Instant,
     /// Messages dropped, per sender (reported with the next actuation).
-    pub dropped: dyncoop_protocol::ipc::DropCounter,
+    pub dropped: DropCounter,
     /// Until when waits are short: a neighbour just subscribed to hands over what it sent
     /// before (its history) when it next wakes, without waking us.
     fresh_until: Instant,
@@ -118,30 +121,30 @@ impl IpcTransport {
     /// Move everything received into the queues.
     pub fn pump(&mut self) {
         // Over Zenoh a launcher on another host cannot be watched as a parent.
-        if self.ep.departed().iter().any(|n| n == "launcher") {
+        if self.ep.departed().contains(&ProcessName::Launcher) {
             self.launcher_gone = true;
         }
         for (peer, bytes, m) in self.ep.drain() {
             let m = match m {
                 Ok(m) => m,
                 Err(e) => {
-                    self.dropped.drop(&peer, &e.to_string());
+                    self.dropped.drop(peer, &e.to_string());
                     continue;
                 }
             };
             if m.header.run != self.run {
                 self.dropped
-                    .drop(&peer, &format!("of another run ({})", m.header.run));
+                    .drop(peer, &format!("of another run ({})", m.header.run));
                 continue;
             }
             let kind = m.payload.kind();
             // Each kind is heard only from its rightful sender: control from the launcher,
             // measurements from the plant, the data plane from the agent the header names.
             let rightful = match kind {
-                Kind::Control => peer == "launcher",
-                Kind::Measurement => peer == "plant",
+                Kind::Control => peer == ProcessName::Launcher,
+                Kind::Measurement => peer == ProcessName::Plant,
                 Kind::Proposal | Kind::Consensus | Kind::Plan => {
-                    peer == agent_name(m.header.sender)
+                    peer == ProcessName::Agent(m.header.sender)
                 }
                 _ => true,
             };
@@ -150,7 +153,7 @@ impl IpcTransport {
                     "a {kind:?} naming agent {}, which this service may not send",
                     m.header.sender
                 );
-                self.dropped.drop(&peer, &why);
+                self.dropped.drop(peer, &why);
                 continue;
             }
             if let Payload::Proposal(p) = &m.payload {
@@ -197,7 +200,7 @@ impl IpcTransport {
     }
 
     /// Send `msg` to the named processes (plant, launcher), counting as a sign of life.
-    pub fn send_to(&mut self, msg: &Message, to: &[&str]) -> Result<usize, IpcError> {
+    pub fn send_to(&mut self, msg: &Message, to: &[ProcessName]) -> Result<usize, SendError> {
         self.last_sent = Instant::now();
         self.ep.send(msg, to)
     }
@@ -205,16 +208,16 @@ impl IpcTransport {
     /// Forget buffered data-plane messages (after a topology change: they belong to the old
     /// epoch) and adopt the new epoch's neighbours: hear the new ones (and wake them, so
     /// that they hand over what they already sent), stop hearing the departed.
-    pub fn set_topology(&mut self, epoch: u32, neighbours: &[AgentId]) -> Result<(), IpcError> {
+    pub fn set_topology(&mut self, epoch: u32, neighbours: &[AgentId]) -> Result<(), ConnectError> {
         let new: std::collections::BTreeSet<AgentId> = neighbours.iter().copied().collect();
-        for gone in self.neighbours.difference(&new) {
-            self.ep.disconnect(&agent_name(*gone));
+        for &gone in self.neighbours.difference(&new) {
+            self.ep.disconnect(ProcessName::Agent(gone));
         }
         for &j in &new {
-            let name = agent_name(j);
-            if !self.ep.is_connected(&name) {
-                self.ep.connect(&name)?;
-                self.ep.wake(&name);
+            let name = ProcessName::Agent(j);
+            if !self.ep.is_connected(name) {
+                self.ep.connect(name)?;
+                self.ep.wake(name);
                 self.fresh_until = Instant::now() + FRESH_FOR;
             }
         }
@@ -234,7 +237,7 @@ impl IpcTransport {
 
 impl Transport for IpcTransport {
     fn send(&mut self, to: AgentId, msg: &Message) -> Result<(), TransportError> {
-        let receiver = agent_name(to);
+        let receiver = ProcessName::Agent(to);
         // Plans and consensus replies are the same for every neighbour: publish once and
         // wake each receiver; proposals differ per owner.
         let key = msg.key();
@@ -243,10 +246,10 @@ impl Transport for IpcTransport {
             self.last_broadcast = Some(key);
             self.last_sent = Instant::now();
             self.ep
-                .send(msg, &[receiver.as_str()])
+                .send(msg, &[receiver])
                 .map_err(|e| TransportError::Failed(e.to_string()))?
         } else {
-            self.ep.wake(&receiver);
+            self.ep.wake(receiver);
             0
         };
         tracing::debug!(
@@ -295,9 +298,18 @@ pub enum AgentProcessError {
     /// The scenario in the run folder is unreadable.
     #[error(transparent)]
     Scenario(#[from] dyncoop_protocol::ScenarioError),
-    /// iceoryx2 failed.
+    /// The run's secret is not in the environment.
     #[error(transparent)]
-    Ipc(#[from] IpcError),
+    Secret(#[from] SecretError),
+    /// The agent's endpoint could not be opened.
+    #[error(transparent)]
+    Open(#[from] OpenError),
+    /// A peer (the plant, the launcher, a neighbour) could not be heard.
+    #[error(transparent)]
+    Connect(#[from] ConnectError),
+    /// A message could not be sent.
+    #[error(transparent)]
+    Send(#[from] SendError),
     /// The agent is not in the scenario.
     #[error("agent {0} is not in the scenario")]
     UnknownAgent(AgentId),
@@ -335,9 +347,9 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     run: u64,
 ) -> Result<(), AgentProcessError> {
     let ns = RunNamespace::for_scenario(run, scenario).with_env()?;
-    let mut ep = Endpoint::new(&ns, &agent_name(id))?;
-    ep.connect("plant")?;
-    ep.connect("launcher")?;
+    let mut ep = Endpoint::new(&ns, ProcessName::Agent(id))?;
+    ep.connect(ProcessName::Plant)?;
+    ep.connect(ProcessName::Launcher)?;
     // The neighbours are heard from `set_topology` on (and new ones after topology
     // changes): an agent hears only its neighbours, so its traffic does not grow with
     // the team.
@@ -348,14 +360,14 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
     tr.set_topology(0, &solver.layout().neighbours())?;
     let hello =
         |step: u32, epoch: u32, payload: Payload| Message::control(run, id, epoch, step, payload);
-    tr.send_to(&hello(0, 0, Payload::Ready), &["launcher"])?;
+    tr.send_to(&hello(0, 0, Payload::Ready), &[ProcessName::Launcher])?;
     // The step being solved: its measurement and the solver state at its start.
     let mut current: Option<(u32, SVector<f64, NX>, SolverState)> = None;
     let mut deferred: Vec<Control> = Vec::new();
     // The step of a measurement put back until its epoch's control arrives: controls for
     // later steps wait for it, as they wait for a step under way.
     let mut awaiting: Option<u32> = None;
-    let parent = dyncoop_protocol::ipc::ParentWatch::new();
+    let parent = ParentWatch::new();
     loop {
         tr.pump();
         if let Some(c) = tr.controls.pop_front() {
@@ -397,7 +409,7 @@ fn run_agent_with<M: Model<NX, NU>, const NX: usize, const NU: usize>(
             };
             if xs.len() != NX || xs.iter().any(|v| !v.is_finite()) {
                 let why = format!("a measurement of {} states, not {NX} finite ones", xs.len());
-                tr.dropped.drop("plant", &why);
+                tr.dropped.drop(ProcessName::Plant, &why);
                 continue;
             }
             let x = setup
@@ -494,7 +506,7 @@ fn solve<M: Model<NX, NU>, const NX: usize, const NU: usize>(
             };
             tr.send_to(
                 &hello(step, solver.epoch(), Payload::Actuation(act)),
-                &["plant"],
+                &[ProcessName::Plant],
             )?;
         }
         Err(TransportError::Interrupted) => {

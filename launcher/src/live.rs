@@ -15,7 +15,8 @@
 //! (its queue is bounded), never the run.
 
 use crate::record::{state_names, MESSAGE_SCHEMA, STATE_SCHEMA};
-use dyncoop_protocol::{Kind, Message, Payload, Scenario};
+use dyncoop_protocol::transport::Direction;
+use dyncoop_protocol::{Kind, Message, Payload, ProcessName, Scenario};
 use std::collections::BTreeMap;
 use std::net::{TcpListener, TcpStream};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
@@ -75,9 +76,15 @@ impl Live {
         })
     }
 
-    /// Hand `m` to the clients: `direction` `send` or `recv`, by `process`, to or from
-    /// `peers`. A measurement (the plant's) also goes to `/states`.
-    pub fn publish(&self, direction: &str, process: &str, peers: &[&str], m: &Message) {
+    /// Hand `m` to the clients: sent or received by `process`, to or from `peers`. A
+    /// measurement (the plant's) also goes to `/states`.
+    pub fn publish(
+        &self,
+        direction: Direction,
+        process: ProcessName,
+        peers: &[ProcessName],
+        m: &Message,
+    ) {
         let mut list = self.clients.lock().unwrap_or_else(|e| e.into_inner());
         if list.is_empty() {
             return;
@@ -90,7 +97,7 @@ impl Live {
         };
         let body = serde_json::json!({
             "t": t,
-            "direction": direction,
+            "direction": direction.as_str(),
             "process": process,
             "peers": peers,
             "kind": kind.name(),

@@ -133,7 +133,7 @@ enum Command {
 }
 
 fn main() {
-    dyncoop_protocol::zenoh_link::configure_runtime();
+    dyncoop_protocol::transport::configure_zenoh_runtime();
     if let Err(e) = run() {
         // One readable line per cause; no backtrace for a user's mistake.
         eprintln!("error: {e:#}");

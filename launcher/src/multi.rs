@@ -3,11 +3,11 @@
 use crate::summary::{EventRecord, FailureRecord, StepRecord, Summary};
 use crate::RunOptions;
 use anyhow::{bail, Context};
-use dyncoop_protocol::agent_name;
-use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::zenoh_link::ZenohSpec;
+use dyncoop_protocol::transport::{
+    new_secret, secret_hex, Direction, Endpoint, RunNamespace, ZenohSpec, MAX_AGENTS,
+};
 use dyncoop_protocol::{
-    now_us, AgentId, Control, DecodeError, Message, Payload, Scenario, TopologyCause,
+    now_us, AgentId, Control, DecodeError, Message, Payload, ProcessName, Scenario, TopologyCause,
     PROTOCOL_VERSION,
 };
 use std::collections::{BTreeMap, BTreeSet};
@@ -19,9 +19,6 @@ use std::time::{Duration, Instant};
 
 /// Seconds the launcher waits for remote agents to join (they are started by hand).
 const REMOTE_JOIN_S: f64 = 300.0;
-
-/// Endpoint name through which `launcher remove` reaches a live launcher.
-pub const REMOTE: &str = "remote";
 
 /// How an agent ended: its process exited (a child), or it failed elsewhere (a remote
 /// agent whose session ended, or one that hung).
@@ -79,13 +76,13 @@ fn spawn(
     dir: &Path,
     exe: &Path,
     args: &[String],
-    log_name: &str,
+    name: ProcessName,
     env: &[(&str, String)],
 ) -> anyhow::Result<Child> {
     if !exe.exists() {
         bail!("{} not found: build the workspace (cargo build --release) so the launcher finds its sibling binaries", exe.display());
     }
-    let stderr = std::fs::File::create(dir.join(format!("{log_name}.stderr")))?;
+    let stderr = std::fs::File::create(dir.join(format!("{name}.stderr")))?;
     Command::new(exe)
         .args(args)
         .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
@@ -113,14 +110,13 @@ impl Launch {
     }
 
     fn broadcast(&mut self, step: u32, c: Control, all: &[AgentId]) -> anyhow::Result<()> {
-        let mut wake: Vec<String> = all.iter().map(|&a| agent_name(a)).collect();
-        wake.push("plant".into());
-        wake.push(REMOTE.into());
-        let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
+        let mut wake: Vec<ProcessName> = all.iter().map(|&a| ProcessName::Agent(a)).collect();
+        wake.push(ProcessName::Plant);
+        wake.push(ProcessName::Remote);
         let m = self.msg(step, Payload::Control(c));
         self.ep.send(&m, &wake)?;
         if let Some(live) = &self.live {
-            live.publish("send", "launcher", &wake, &m);
+            live.publish(Direction::Send, ProcessName::Launcher, &wake, &m);
         }
         Ok(())
     }
@@ -192,7 +188,7 @@ pub fn run_processes(
     opts: &RunOptions,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<(Summary, PathBuf)> {
-    let most = dyncoop_protocol::ipc::MAX_AGENTS;
+    let most = MAX_AGENTS;
     if s.agents.len() > most {
         bail!(
             "{} has {} agents; a process run holds at most {most} (the plant and the launcher \
@@ -245,7 +241,7 @@ pub fn run_processes(
     )?;
     // Only this user can read the folder (with the secret for `launcher remove`); the
     // children get the secret in their environment.
-    let secret = dyncoop_protocol::ipc::new_secret().context("making the run's secret")?;
+    let secret = new_secret().context("making the run's secret")?;
     {
         use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
         std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
@@ -255,10 +251,7 @@ pub fn run_processes(
             .truncate(true)
             .mode(0o600)
             .open(dir.join("run.secret"))?;
-        std::io::Write::write_all(
-            &mut f,
-            dyncoop_protocol::ipc::secret_hex(&secret).as_bytes(),
-        )?;
+        std::io::Write::write_all(&mut f, secret_hex(&secret).as_bytes())?;
     }
     let mut ns = RunNamespace::for_scenario(run, s).with_secret(secret);
     if net.zenoh {
@@ -407,7 +400,7 @@ fn supervise(ctx: &Ctx<'_>) -> (Summary, anyhow::Result<()>) {
     let (s, steps) = (ctx.s, ctx.steps);
     let started = Instant::now();
     let mut summary = Summary::new(&s.name, "processes", steps);
-    let mut children: BTreeMap<String, Child> = BTreeMap::new();
+    let mut children: BTreeMap<ProcessName, Child> = BTreeMap::new();
     let r = supervise_inner(ctx, &mut summary, &mut children);
     // Stop every child that is still there.
     let deadline = Instant::now() + Duration::from_secs(5);
@@ -428,14 +421,14 @@ fn supervise(ctx: &Ctx<'_>) -> (Summary, anyhow::Result<()>) {
 fn supervise_inner(
     ctx: &Ctx<'_>,
     summary: &mut Summary,
-    children: &mut BTreeMap<String, Child>,
+    children: &mut BTreeMap<ProcessName, Child>,
 ) -> anyhow::Result<()> {
     let s = ctx.s;
-    let mut ep = Endpoint::new(ctx.ns, "launcher")?;
-    ep.connect("plant")?;
-    ep.connect(REMOTE)?;
+    let mut ep = Endpoint::new(ctx.ns, ProcessName::Launcher)?;
+    ep.connect(ProcessName::Plant)?;
+    ep.connect(ProcessName::Remote)?;
     for a in s.agent_ids() {
-        ep.connect(&agent_name(a))?;
+        ep.connect(ProcessName::Agent(a))?;
     }
     // Before the children start, so a viewer sees the run from its first message.
     let live = match ctx.opts.live {
@@ -505,13 +498,16 @@ fn supervise_inner(
 }
 
 /// Start the plant and one process per agent; their pids go to `pids.json`.
-fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyhow::Result<()> {
+fn spawn_children(
+    ctx: &Ctx<'_>,
+    children: &mut BTreeMap<ProcessName, Child>,
+) -> anyhow::Result<()> {
     let (dir, run) = (ctx.dir, ctx.run);
     let env = ctx.ns.child_env();
     let bins = bin_dir()?;
     let scenario_path = dir.join("scenario.toml");
     children.insert(
-        "plant".into(),
+        ProcessName::Plant,
         spawn(
             dir,
             &bins.join("plant-sim"),
@@ -523,7 +519,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
                 "--steps".into(),
                 ctx.steps.to_string(),
             ],
-            "plant",
+            ProcessName::Plant,
             &env,
         )?,
     );
@@ -531,6 +527,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
         if ctx.opts.network.remote_agents.contains(&a) {
             continue;
         }
+        let name = ProcessName::Agent(a);
         let args = vec![
             "--scenario".into(),
             scenario_path.display().to_string(),
@@ -539,12 +536,9 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
             "--run".into(),
             run.to_string(),
             "--log".into(),
-            dir.join(format!("agent-{a}.log")).display().to_string(),
+            dir.join(format!("{name}.log")).display().to_string(),
         ];
-        children.insert(
-            agent_name(a),
-            spawn(dir, &bins.join("agent"), &args, &agent_name(a), &env)?,
-        );
+        children.insert(name, spawn(dir, &bins.join("agent"), &args, name, &env)?);
     }
     if !ctx.opts.network.remote_agents.is_empty() {
         let connect = match &ctx.ns.zenoh {
@@ -556,8 +550,9 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
              unspecified address by this host's) with the run's scenario and secret:\n"
         );
         for &a in &ctx.opts.network.remote_agents {
+            let name = ProcessName::Agent(a);
             text += &format!(
-                "agent --scenario scenario.toml --id {a} --run {run} --log agent-{a}.log \
+                "agent --scenario scenario.toml --id {a} --run {run} --log {name}.log \
                  --connect {connect} --secret-file run.secret\n"
             );
         }
@@ -568,7 +563,7 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
         );
     }
     // For tools and tests that need to signal a process of the run.
-    let pids: BTreeMap<&String, u32> = children.iter().map(|(n, c)| (n, c.id())).collect();
+    let pids: BTreeMap<&ProcessName, u32> = children.iter().map(|(n, c)| (n, c.id())).collect();
     std::fs::write(dir.join("pids.json"), serde_json::to_string_pretty(&pids)?)?;
     Ok(())
 }
@@ -577,16 +572,16 @@ fn spawn_children(ctx: &Ctx<'_>, children: &mut BTreeMap<String, Child>) -> anyh
 fn ready_barrier(
     ctx: &Ctx<'_>,
     l: &mut Launch,
-    children: &mut BTreeMap<String, Child>,
+    children: &mut BTreeMap<ProcessName, Child>,
 ) -> anyhow::Result<()> {
-    let mut ready: BTreeSet<String> = BTreeSet::new();
-    let mut expected: BTreeSet<String> = children.keys().cloned().collect();
+    let mut ready: BTreeSet<ProcessName> = BTreeSet::new();
+    let mut expected: BTreeSet<ProcessName> = children.keys().copied().collect();
     expected.extend(
         ctx.opts
             .network
             .remote_agents
             .iter()
-            .map(|&a| agent_name(a)),
+            .map(|&a| ProcessName::Agent(a)),
     );
     // Remote agents are started by hand: they get longer.
     let deadline_s = if ctx.opts.network.remote_agents.is_empty() {
@@ -605,7 +600,7 @@ fn ready_barrier(
             bail!("{gone} (remote) left during start-up: its Zenoh session ended; see its own log");
         }
         for (peer, _, m) in l.ep.drain() {
-            if expected.contains(&peer) && ready_from(&peer, &m)? {
+            if expected.contains(&peer) && ready_from(peer, &m)? {
                 ready.insert(peer);
             }
         }
@@ -620,7 +615,10 @@ fn ready_barrier(
         if Instant::now() > until {
             bail!(
                 "processes not ready within {deadline_s} s: {:?} missing",
-                expected.difference(&ready).collect::<Vec<_>>()
+                expected
+                    .difference(&ready)
+                    .map(ToString::to_string)
+                    .collect::<Vec<_>>()
             );
         }
         l.ep.wait(Duration::from_millis(100));
@@ -631,7 +629,7 @@ fn ready_barrier(
 /// Whether a start-up message of process `peer` says it is ready. A process of another
 /// build speaks another protocol version: every message it sends is rejected, so without
 /// this it would only show as "not ready" when the deadline passes.
-fn ready_from(peer: &str, m: &Result<Message, DecodeError>) -> anyhow::Result<bool> {
+fn ready_from(peer: ProcessName, m: &Result<Message, DecodeError>) -> anyhow::Result<bool> {
     match m {
         Ok(Message {
             payload: Payload::Ready,
@@ -660,7 +658,7 @@ struct Supervisor<'a, 'c> {
     l: Launch,
     all: Vec<AgentId>,
     summary: &'a mut Summary,
-    children: &'a mut BTreeMap<String, Child>,
+    children: &'a mut BTreeMap<ProcessName, Child>,
     /// The step under way (from the plant's measurements).
     latest: u32,
     /// Scripted events already announced, by step.
@@ -687,20 +685,19 @@ impl Supervisor<'_, '_> {
         for (peer, _, m) in self.l.ep.drain() {
             let Ok(m) = m else { continue };
             if let Some(live) = &self.l.live {
-                live.publish("recv", "launcher", &[peer.as_str()], &m);
+                live.publish(Direction::Recv, ProcessName::Launcher, &[peer], &m);
             }
             // A sign of life only from the agent itself: a message of this run (so with
             // its secret) naming the service's agent. A stranger's cannot keep a hung
             // agent alive.
             if let Some(id) = peer
-                .strip_prefix("agent-")
-                .and_then(|v| v.parse::<AgentId>().ok())
+                .agent()
                 .filter(|&id| m.header.run == self.ctx.run && m.header.sender == id)
             {
                 self.last_heard.insert(id, Instant::now());
             }
             match m.payload {
-                Payload::Measurement(_) if peer == "plant" => {
+                Payload::Measurement(_) if peer == ProcessName::Plant => {
                     if m.header.step > self.latest {
                         self.report_progress(m.header.step);
                     }
@@ -710,8 +707,12 @@ impl Supervisor<'_, '_> {
                         self.l.pending_switch = None;
                     }
                 }
-                Payload::Finished { error } if peer == "plant" => inbox.finished = Some(error),
-                Payload::RemoveRequest { agents } if peer == REMOTE => inbox.requests.push(agents),
+                Payload::Finished { error } if peer == ProcessName::Plant => {
+                    inbox.finished = Some(error)
+                }
+                Payload::RemoveRequest { agents } if peer == ProcessName::Remote => {
+                    inbox.requests.push(agents)
+                }
                 _ => {}
             }
         }
@@ -824,7 +825,7 @@ impl Supervisor<'_, '_> {
             .map(|(&id, _)| id)
             .collect();
         for id in silent {
-            let name = agent_name(id);
+            let name = ProcessName::Agent(id);
             let remote = self.ctx.opts.network.remote_agents.contains(&id);
             if !remote && !self.children.contains_key(&name) {
                 continue;
@@ -843,7 +844,7 @@ impl Supervisor<'_, '_> {
                 }
                 None => {
                     let why = format!("no message within {} s", self.silence.as_secs_f64());
-                    self.agent_exited(id, &name, Exit::Failed(why))?
+                    self.agent_exited(id, name, Exit::Failed(why))?
                 }
             }
         }
@@ -854,10 +855,7 @@ impl Supervisor<'_, '_> {
     /// child's exit. The launcher's own children are reaped instead.
     fn departures(&mut self) -> anyhow::Result<()> {
         for name in self.l.ep.departed() {
-            let Some(id) = name
-                .strip_prefix("agent-")
-                .and_then(|i| i.parse::<AgentId>().ok())
-            else {
+            let Some(id) = name.agent() else {
                 continue;
             };
             if self.ctx.opts.network.remote_agents.contains(&id) {
@@ -868,7 +866,7 @@ impl Supervisor<'_, '_> {
                 } else {
                     Exit::Failed("its Zenoh session ended (liveliness token gone)".into())
                 };
-                self.agent_exited(id, &name, exit)?;
+                self.agent_exited(id, name, exit)?;
             }
         }
         Ok(())
@@ -879,7 +877,7 @@ impl Supervisor<'_, '_> {
         let mut dead = Vec::new();
         for (name, c) in self.children.iter_mut() {
             if let Ok(Some(status)) = c.try_wait() {
-                dead.push((name.clone(), status));
+                dead.push((*name, status));
             }
         }
         // Ctrl-C reaches the whole process group: children dying of SIGINT are the user's
@@ -900,11 +898,11 @@ impl Supervisor<'_, '_> {
         }
         for (name, status) in dead {
             self.children.remove(&name);
-            if name == "plant" {
+            if name == ProcessName::Plant {
                 return Err(self.plant_exited(status));
             }
-            let id: AgentId = name.trim_start_matches("agent-").parse().unwrap_or(0);
-            self.agent_exited(id, &name, Exit::Process(status))?;
+            let id: AgentId = name.agent().unwrap_or(0);
+            self.agent_exited(id, name, Exit::Process(status))?;
         }
         Ok(())
     }
@@ -929,7 +927,7 @@ impl Supervisor<'_, '_> {
         )
     }
 
-    fn agent_exited(&mut self, id: AgentId, name: &str, status: Exit) -> anyhow::Result<()> {
+    fn agent_exited(&mut self, id: AgentId, name: ProcessName, status: Exit) -> anyhow::Result<()> {
         let latest = self.latest;
         // A removed agent exits cleanly once its removal is in effect. One that dies
         // before (its removal pending, the step under way still waiting for it) is a
@@ -1001,7 +999,8 @@ mod tests {
         let other = Err(DecodeError::Version {
             got: PROTOCOL_VERSION - 1,
         });
-        let e = ready_from("agent-3", &other).unwrap_err().to_string();
+        let agent = ProcessName::Agent(3);
+        let e = ready_from(agent, &other).unwrap_err().to_string();
         assert!(
             e.contains("agent-3")
                 && e.contains(&format!("version {}", PROTOCOL_VERSION - 1))
@@ -1009,7 +1008,7 @@ mod tests {
             "{e}"
         );
         // Anything else that is not a Ready message only leaves the process not ready yet.
-        assert!(!ready_from("agent-3", &Err(DecodeError::BadMagic)).unwrap());
-        assert!(!ready_from("agent-3", &Err(DecodeError::Unauthenticated)).unwrap());
+        assert!(!ready_from(agent, &Err(DecodeError::BadMagic)).unwrap());
+        assert!(!ready_from(agent, &Err(DecodeError::Unauthenticated)).unwrap());
     }
 }

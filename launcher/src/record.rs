@@ -1,5 +1,5 @@
 //! `launcher run --record`: every message a run's processes sent or received, merged from
-//! their per-process records (`traffic/<process>.jsonl`, [`dyncoop_protocol::ipc`]) into
+//! their per-process records (`traffic/<process>.jsonl`, [`dyncoop_protocol::transport`]) into
 //! `traffic.mcap`, which Foxglove opens (docs/outputs.md).
 //!
 //! One channel per message kind (`/plan`, `/proposal`, `/consensus`, `/measurement`,
@@ -14,7 +14,8 @@
 use anyhow::Context;
 use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Quadrotor, Satellite};
 use dyncoop_protocol::scenario::ModelSpec;
-use dyncoop_protocol::Scenario;
+use dyncoop_protocol::transport::Direction;
+use dyncoop_protocol::{Kind, ProcessName, Scenario};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -125,8 +126,10 @@ pub fn merge(s: &Scenario, dir: &Path, out: &Path) -> anyhow::Result<usize> {
         )?;
         *seq += 1;
         written += 1;
-        let plant_sent = v["process"] == "plant" && v["direction"] == "send";
-        if kind == "measurement" && plant_sent {
+        let process: Option<ProcessName> = v["process"].as_str().and_then(|p| p.parse().ok());
+        let plant_sent =
+            process == Some(ProcessName::Plant) && v["direction"] == Direction::Send.as_str();
+        if kind == Kind::Measurement.name() && plant_sent {
             let step = &v["message"]["header"]["step"];
             let per_agent = v["message"]["payload"]["Measurement"]["states"].as_array();
             for entry in per_agent.into_iter().flatten() {

@@ -1,10 +1,9 @@
 //! `launcher remove`: ask a live launcher to remove agents.
 
-use crate::multi::{read_run_id, REMOTE};
+use crate::multi::read_run_id;
 use anyhow::{bail, Context};
-use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-use dyncoop_protocol::zenoh_link::ZenohSpec;
-use dyncoop_protocol::{AgentId, Control, Message, Payload, TopologyCause};
+use dyncoop_protocol::transport::{parse_secret, Endpoint, RunNamespace, ZenohSpec};
+use dyncoop_protocol::{AgentId, Control, Message, Payload, ProcessName, TopologyCause};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -24,15 +23,15 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
     let secret_file = run_dir.join("run.secret");
     let secret = std::fs::read_to_string(&secret_file)
         .ok()
-        .and_then(|t| dyncoop_protocol::ipc::parse_secret(&t))
+        .and_then(|t| parse_secret(&t))
         .with_context(|| format!("{} is missing or malformed", secret_file.display()))?;
     let mut ns = RunNamespace::for_scenario(run, &scenario).with_secret(secret);
     if let Some(connect) = zenoh_connect(run_dir)? {
         ns = ns.with_zenoh(ZenohSpec::Client { connect });
     }
-    let mut ep =
-        Endpoint::new(&ns, REMOTE).context("connecting to the run (is it still running?)")?;
-    ep.connect("launcher")?;
+    let mut ep = Endpoint::new(&ns, ProcessName::Remote)
+        .context("connecting to the run (is it still running?)")?;
+    ep.connect(ProcessName::Launcher)?;
     let msg = Message::control(
         run,
         0,
@@ -46,7 +45,7 @@ pub fn remove(run_dir: &Path, agents: &[AgentId]) -> anyhow::Result<()> {
     // Re-send until acknowledged: the launcher may not have mapped our publisher yet, and a
     // sample published before that would be lost.
     while Instant::now() < until {
-        ep.send(&msg, &["launcher"])?;
+        ep.send(&msg, &[ProcessName::Launcher])?;
         ep.wait(Duration::from_millis(200));
         for (_, _, m) in ep.drain() {
             if let Ok(Message {

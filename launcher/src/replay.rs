@@ -7,7 +7,9 @@
 use anyhow::{bail, Context};
 use dyncoop_agent::kinds::{with_kind, Model, Setup, WithKind};
 use dyncoop_agent::transport::{Transport, TransportError};
-use dyncoop_protocol::{encode, AgentId, Control, Key, Kind, Message, Payload, Scenario};
+use dyncoop_protocol::{
+    encode, AgentId, Control, Key, Kind, Message, Payload, ProcessName, Scenario,
+};
 use nalgebra::SVector;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -25,7 +27,7 @@ fn read(dir: &Path, id: AgentId) -> anyhow::Result<Recording> {
     let path = dir.join("traffic.mcap");
     let bytes = std::fs::read(&path)
         .with_context(|| format!("reading {} (record the run with --record)", path.display()))?;
-    let me = dyncoop_protocol::agent_name(id);
+    let me = ProcessName::Agent(id);
     let mut rec = Recording {
         received: Vec::new(),
         sent: HashMap::new(),
@@ -36,7 +38,8 @@ fn read(dir: &Path, id: AgentId) -> anyhow::Result<Recording> {
             continue;
         }
         let v: serde_json::Value = serde_json::from_slice(&m.data)?;
-        if v["process"] != me.as_str() {
+        let process = v["process"].as_str().and_then(|p| p.parse().ok());
+        if process != Some(me) {
             continue;
         }
         let msg: Message = serde_json::from_value(v["message"].clone())

@@ -571,8 +571,8 @@ fn recording_writes_a_readable_mcap_works() {
 /// dropped, and the run's trajectories are bit-identical to an undisturbed run.
 #[test]
 fn hostile_messages_are_dropped_works() {
-    use dyncoop_protocol::ipc::{Endpoint, RunNamespace};
-    use dyncoop_protocol::{Actuation, Control, Measurement, Message, Payload};
+    use dyncoop_protocol::transport::{parse_secret, Endpoint, RunNamespace};
+    use dyncoop_protocol::{Actuation, Control, Measurement, Message, Payload, ProcessName};
     // Sixty steps (1.5 s at 25 ms a step): the attacker's connections take up to 0.7 s to
     // open on a loaded machine, and the attack must still cover many steps.
     const STEPS: u32 = 60;
@@ -603,22 +603,22 @@ fn hostile_messages_are_dropped_works() {
         serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     let run_id = run_json["run"].as_u64().unwrap();
     let secret = std::fs::read_to_string(out.join("run.secret")).unwrap();
-    let secret = dyncoop_protocol::ipc::parse_secret(&secret).unwrap();
-    let agents = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5"];
+    let secret = parse_secret(&secret).unwrap();
+    let agents: Vec<ProcessName> = (1..=5).map(ProcessName::Agent).collect();
     let stranger =
         RunNamespace::for_scenario(run_id, &dyncoop_protocol::Scenario::load(&file).unwrap());
     let ns = stranger.clone().with_secret(secret);
-    let mut fake_plant = Endpoint::new(&ns, "plant").unwrap();
-    let mut fake_agent = Endpoint::new(&ns, "agent-2").unwrap();
-    let mut fake_launcher = Endpoint::new(&stranger, "launcher").unwrap();
-    for a in agents {
+    let mut fake_plant = Endpoint::new(&ns, ProcessName::Plant).unwrap();
+    let mut fake_agent = Endpoint::new(&ns, ProcessName::Agent(2)).unwrap();
+    let mut fake_launcher = Endpoint::new(&stranger, ProcessName::Launcher).unwrap();
+    for &a in &agents {
         fake_plant.connect(a).unwrap();
         fake_agent.connect(a).unwrap();
         fake_launcher.connect(a).unwrap();
     }
-    fake_launcher.connect("plant").unwrap();
-    fake_plant.connect("plant").unwrap();
-    fake_agent.connect("plant").unwrap();
+    fake_launcher.connect(ProcessName::Plant).unwrap();
+    fake_plant.connect(ProcessName::Plant).unwrap();
+    fake_agent.connect(ProcessName::Plant).unwrap();
     let opened = started.elapsed();
     wait_for_steps(&out, 2, &mut child);
     let act = |input: Vec<f64>| Actuation {
@@ -651,15 +651,22 @@ fn hostile_messages_are_dropped_works() {
             }
             let forged =
                 Message::control(run_id, 1, 0, step, Payload::Actuation(act(vec![0.2; 2])));
-            fake_plant.send(&forged, &["plant"]).unwrap();
+            fake_plant.send(&forged, &[ProcessName::Plant]).unwrap();
             let stop = Message::control(run_id, 2, 0, step, Payload::Control(Control::Shutdown));
             fake_agent
-                .send(&stop, &["agent-1", "agent-3", "plant"])
+                .send(
+                    &stop,
+                    &[
+                        ProcessName::Agent(1),
+                        ProcessName::Agent(3),
+                        ProcessName::Plant,
+                    ],
+                )
                 .unwrap();
             let one = Message::control(run_id, 2, 0, step, Payload::Actuation(act(vec![0.1])));
-            fake_agent.send(&one, &["plant"]).unwrap();
-            let mut all = agents.to_vec();
-            all.push("plant");
+            fake_agent.send(&one, &[ProcessName::Plant]).unwrap();
+            let mut all = agents.clone();
+            all.push(ProcessName::Plant);
             let stop = Message::control(run_id, 0, 0, step, Payload::Control(Control::Shutdown));
             fake_launcher.send(&stop, &all).unwrap();
             sent += 1;

@@ -3,11 +3,14 @@
 
 use crate::{Plant, PlantError};
 use dyncoop_dynamics::{DoubleIntegrator, Dynamics, Quadrotor, Satellite};
-use dyncoop_protocol::agent_name;
-use dyncoop_protocol::ipc::{Endpoint, IpcError, RunNamespace};
 use dyncoop_protocol::scenario::ModelSpec;
+use dyncoop_protocol::transport::{
+    ConnectError, DropCounter, Endpoint, OpenError, ParentWatch, RunNamespace, SecretError,
+    SendError,
+};
 use dyncoop_protocol::{
-    Actuation, AgentId, Control, Measurement, Message, Payload, Scenario, TopologyCause,
+    Actuation, AgentId, Control, Measurement, Message, Payload, ProcessName, Scenario,
+    TopologyCause,
 };
 use nalgebra::SVector;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
@@ -18,9 +21,18 @@ use std::time::{Duration, Instant};
 /// Why the plant stopped early.
 #[derive(Debug, thiserror::Error)]
 pub enum PlantProcessError {
-    /// iceoryx2 failed.
+    /// The run's secret is not in the environment.
     #[error(transparent)]
-    Ipc(#[from] IpcError),
+    Secret(#[from] SecretError),
+    /// The plant's endpoint could not be opened.
+    #[error(transparent)]
+    Open(#[from] OpenError),
+    /// The launcher or an agent could not be heard.
+    #[error(transparent)]
+    Connect(#[from] ConnectError),
+    /// A message could not be sent.
+    #[error(transparent)]
+    Send(#[from] SendError),
     /// Recording failed.
     #[error(transparent)]
     Plant(#[from] PlantError),
@@ -52,7 +64,7 @@ struct State {
     /// Steps whose scripted topology change has been applied.
     scripted_done: BTreeSet<u32>,
     /// Messages the plant dropped, per sender.
-    dropped: dyncoop_protocol::ipc::DropCounter,
+    dropped: DropCounter,
 }
 
 /// Run the plant of `scenario` for `steps` steps, recording into `dir`. Returns the steps done.
@@ -83,11 +95,11 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     steps: u32,
 ) -> Result<u32, PlantProcessError> {
     let ns = RunNamespace::for_scenario(run, scenario).with_env()?;
-    let mut ep = Endpoint::new(&ns, "plant")?;
-    ep.connect("launcher")?;
+    let mut ep = Endpoint::new(&ns, ProcessName::Plant)?;
+    ep.connect(ProcessName::Launcher)?;
     let ids = scenario.agent_ids();
     for &a in &ids {
-        ep.connect(&agent_name(a))?;
+        ep.connect(ProcessName::Agent(a))?;
     }
     let (plant, csv) = crate::plant_of(model, scenario, dir)?;
     let jsonl = std::io::BufWriter::new(std::fs::File::create(dir.join("steps.jsonl"))?);
@@ -105,10 +117,10 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         plant,
         csv,
         jsonl,
-        parent: dyncoop_protocol::ipc::ParentWatch::new(),
+        parent: ParentWatch::new(),
         step_timeout: Duration::from_secs_f64(scenario.runtime.step_timeout_s),
     };
-    p.ep.send(&p.msg(0, Payload::Ready), &["launcher"])?;
+    p.ep.send(&p.msg(0, Payload::Ready), &[ProcessName::Launcher])?;
     p.await_start()?;
     for t in 0..steps {
         p.await_scripted_topology(t)?;
@@ -119,7 +131,7 @@ fn run_plant_of<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
     }
     p.ep.send(
         &p.msg(steps, Payload::Finished { error: None }),
-        &["launcher"],
+        &[ProcessName::Launcher],
     )?;
     Ok(steps)
 }
@@ -133,7 +145,7 @@ struct PlantRun<'a, M, const NX: usize, const NU: usize> {
     plant: Plant<M, NX, NU>,
     csv: crate::TrajectoryWriter,
     jsonl: std::io::BufWriter<std::fs::File>,
-    parent: dyncoop_protocol::ipc::ParentWatch,
+    parent: ParentWatch,
     step_timeout: Duration,
 }
 
@@ -208,14 +220,13 @@ impl<M: Dynamics<NX, NU>, const NX: usize, const NU: usize> PlantRun<'_, M, NX, 
                 .map(|(a, x)| (*a, x.as_slice().to_vec()))
                 .collect(),
         };
-        let wake: Vec<String> = self
+        let wake: Vec<ProcessName> = self
             .st
             .live
             .iter()
-            .map(|&a| agent_name(a))
-            .chain(["launcher".to_string()])
+            .map(|&a| ProcessName::Agent(a))
+            .chain([ProcessName::Launcher])
             .collect();
-        let wake: Vec<&str> = wake.iter().map(|s| s.as_str()).collect();
         let msg = self.msg(t, Payload::Measurement(m));
         self.ep.send(&msg, &wake)?;
         Ok(())
@@ -313,7 +324,7 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
         let m = match m {
             Ok(m) => m,
             Err(e) => {
-                st.dropped.drop(&peer, &e.to_string());
+                st.dropped.drop(peer, &e.to_string());
                 continue;
             }
         };
@@ -325,23 +336,23 @@ fn collect<M: Dynamics<NX, NU>, const NX: usize, const NU: usize>(
                     && in_progress == Some(step)
                     && st.live.contains(&m.header.sender) =>
             {
-                if peer != agent_name(m.header.sender) {
+                if peer != ProcessName::Agent(m.header.sender) {
                     let why = format!("an actuation in agent {}'s name", m.header.sender);
-                    st.dropped.drop(&peer, &why);
+                    st.dropped.drop(peer, &why);
                 } else if a.input.len() != NU || a.input.iter().any(|v| !v.is_finite()) {
                     let why = format!(
                         "an actuation of {} inputs, not {NU} finite ones",
                         a.input.len()
                     );
-                    st.dropped.drop(&peer, &why);
+                    st.dropped.drop(peer, &why);
                 } else {
                     got.insert(m.header.sender, (m.header.epoch, a));
                 }
             }
             // Control only from the launcher.
-            Payload::Control(_) if peer != "launcher" => {
+            Payload::Control(_) if peer != ProcessName::Launcher => {
                 st.dropped
-                    .drop(&peer, "a control message not from the launcher");
+                    .drop(peer, "a control message not from the launcher");
             }
             Payload::Control(Control::Shutdown) => return Err(PlantProcessError::Shutdown(step)),
             Payload::Control(c @ (Control::Topology { .. } | Control::SwitchTask { .. })) => {

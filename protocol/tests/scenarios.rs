@@ -105,7 +105,7 @@ fn max_degree_covers_the_scripted_topologies_works() {
     wheel.events.clear();
     assert_eq!(wheel.max_degree(), 4);
     assert_eq!(
-        dyncoop_protocol::ipc::buffer_for(40),
+        dyncoop_protocol::transport::buffer_for(40),
         2 * 41 + 8,
         "a complete graph of 41 needs more than the default 32"
     );

@@ -32,16 +32,16 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    dyncoop_protocol::zenoh_link::configure_runtime();
+    dyncoop_protocol::transport::configure_zenoh_runtime();
     let a = Args::parse();
     // What the launcher would have put into the environment (read once it starts).
     if let Some(c) = &a.connect {
-        std::env::set_var(dyncoop_protocol::ipc::ZENOH_ENV, c);
+        std::env::set_var(dyncoop_protocol::transport::ZENOH_ENV, c);
     }
     if let Some(f) = &a.secret_file {
         let text = std::fs::read_to_string(f)
             .map_err(|e| anyhow::anyhow!("cannot read the secret {}: {e}", f.display()))?;
-        std::env::set_var(dyncoop_protocol::ipc::SECRET_ENV, text.trim());
+        std::env::set_var(dyncoop_protocol::transport::SECRET_ENV, text.trim());
     }
     dyncoop_protocol::logging::init_json(&a.log)
         .map_err(|e| anyhow::anyhow!("cannot open log {}: {e}", a.log.display()))?;

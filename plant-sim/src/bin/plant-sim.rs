@@ -21,7 +21,7 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    dyncoop_protocol::zenoh_link::configure_runtime();
+    dyncoop_protocol::transport::configure_zenoh_runtime();
     let a = Args::parse();
     let log = a.run_dir.join("plant.log");
     dyncoop_protocol::logging::init_json(&log)

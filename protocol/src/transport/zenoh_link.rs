@@ -1,4 +1,4 @@
-//! The Zenoh link of an [`Endpoint`](crate::ipc::Endpoint): the same messages (secret,
+//! The Zenoh link of an [`Endpoint`](super::Endpoint): the same messages (secret,
 //! header, encoding) as over shared memory, carried by Zenoh, so that processes of a run
 //! may sit on different hosts.
 //!
@@ -13,45 +13,14 @@
 //! Every message carries a sequence number in its Zenoh attachment, so that one that
 //! arrives both live and from the history is delivered once.
 
-use crate::ipc::IpcError;
+use super::error::{ConnectError, OpenError, SendError, ZenohConfigError};
+use super::namespace::{ZenohSpec, HISTORY};
+use crate::ProcessName;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
-
-/// Messages an endpoint keeps for subscribers that come later (as the shared-memory
-/// publishers' history).
-pub const HISTORY: usize = 8;
-
-/// How an endpoint reaches the run's Zenoh network.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum ZenohSpec {
-    /// The launcher: a router listening on these Zenoh endpoints (`tcp/<ip>:<port>`).
-    Router {
-        /// Listen endpoints.
-        listen: Vec<String>,
-    },
-    /// Every other process: a client of the router at these endpoints.
-    Client {
-        /// Router endpoints.
-        connect: Vec<String>,
-    },
-}
-
-impl ZenohSpec {
-    /// The endpoints a process on the launcher's host connects to, for a router spec:
-    /// an unspecified listen address (`0.0.0.0`) is reached on loopback.
-    pub fn local_connect(&self) -> Vec<String> {
-        match self {
-            ZenohSpec::Router { listen } => listen
-                .iter()
-                .map(|l| l.replace("/0.0.0.0:", "/127.0.0.1:"))
-                .collect(),
-            ZenohSpec::Client { connect } => connect.clone(),
-        }
-    }
-}
 
 /// Zenoh's thread pools for a process of a run: one worker each. Zenoh's defaults give
 /// each of its five pools several threads, which compete for two cores with the run's own
@@ -70,24 +39,17 @@ pub fn configure_runtime() {
     }
 }
 
-fn zerr<E: std::fmt::Display>(what: &'static str) -> impl Fn(E) -> IpcError {
-    move |e| IpcError {
-        what,
-        detail: e.to_string(),
-    }
-}
-
 /// What the callbacks hand to the endpoint's thread.
 #[derive(Default)]
 struct Inbox {
     /// `(peer, sequence number, bytes)` in arrival order.
-    items: VecDeque<(String, u64, Vec<u8>)>,
+    items: VecDeque<(ProcessName, u64, Vec<u8>)>,
     /// Sequence numbers delivered per peer (recent ones only), against duplicates.
-    seen: BTreeMap<String, BTreeSet<u64>>,
+    seen: BTreeMap<ProcessName, BTreeSet<u64>>,
     /// A wake (or message) arrived since the last wait.
     woken: bool,
     /// Endpoints whose liveliness token vanished, not yet reported.
-    departed: Vec<String>,
+    departed: Vec<ProcessName>,
 }
 
 type Shared = Arc<(Mutex<Inbox>, Condvar)>;
@@ -96,10 +58,10 @@ type Shared = Arc<(Mutex<Inbox>, Condvar)>;
 /// `ZBytes` share the sent buffer, so keeping them copies nothing.
 type History = Arc<Mutex<VecDeque<(u64, zenoh::bytes::ZBytes)>>>;
 
-fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
+fn push(shared: &Shared, peer: ProcessName, seq: u64, bytes: Vec<u8>) {
     let (m, cv) = &**shared;
     let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
-    let seen = inbox.seen.entry(peer.to_string()).or_default();
+    let seen = inbox.seen.entry(peer).or_default();
     // Only the last few are kept: a duplicate comes from the history, which is short, and
     // anything older than the oldest kept was delivered already.
     let full = seen.len() >= 4 * HISTORY;
@@ -112,7 +74,7 @@ fn push(shared: &Shared, peer: &str, seq: u64, bytes: Vec<u8>) {
     while seen.len() > 4 * HISTORY {
         seen.pop_first();
     }
-    inbox.items.push_back((peer.to_string(), seq, bytes));
+    inbox.items.push_back((peer, seq, bytes));
     inbox.woken = true;
     cv.notify_all();
 }
@@ -123,14 +85,14 @@ fn seq_of(attachment: Option<&zenoh::bytes::ZBytes>) -> Option<u64> {
 }
 
 /// One endpoint's Zenoh session and declarations.
-pub struct ZenohLink {
+pub(super) struct ZenohLink {
     session: zenoh::Session,
     key: String,
-    name: String,
+    name: ProcessName,
     publisher: String,
     seq: u64,
     history: History,
-    subscribers: BTreeMap<String, zenoh::pubsub::Subscriber<()>>,
+    subscribers: BTreeMap<ProcessName, zenoh::pubsub::Subscriber<()>>,
     shared: Shared,
     _queryable: zenoh::query::Queryable<()>,
     _alive: zenoh::liveliness::LivelinessToken,
@@ -139,10 +101,10 @@ pub struct ZenohLink {
 
 impl ZenohLink {
     /// Open endpoint `name`'s session in the run under key `key` (`dyncoop/<run>`).
-    pub fn new(key: String, spec: &ZenohSpec, name: &str) -> Result<Self, IpcError> {
+    pub(super) fn new(key: String, spec: &ZenohSpec, name: ProcessName) -> Result<Self, OpenError> {
         let session = zenoh::open(config(spec)?)
             .wait()
-            .map_err(zerr("zenoh session"))?;
+            .map_err(|cause| OpenError::ZenohSession { name, cause })?;
         // Puts name their key in full rather than through a declared publisher: with a
         // declared one, the router's numeric key mapping could reach a receiver after the
         // data that uses it ("Received Data for unknown expr_id"), and the message was lost.
@@ -172,49 +134,61 @@ impl ZenohLink {
                     }
                 }
             })
-            .map_err(zerr("history thread"))?;
+            .map_err(|cause| OpenError::HistoryThread { name, cause })?;
         let queries = Mutex::new(queries);
+        let history_key = format!("{key}/history/{name}");
         let queryable = session
-            .declare_queryable(format!("{key}/history/{name}"))
+            .declare_queryable(history_key.clone())
             .callback(move |q| {
                 let _ = queries.lock().unwrap_or_else(|e| e.into_inner()).send(q);
             })
             .wait()
-            .map_err(zerr("zenoh queryable"))?;
+            .map_err(|cause| OpenError::Queryable {
+                key: history_key,
+                cause,
+            })?;
+        let alive_key = format!("{key}/alive/{name}");
         let alive = session
             .liveliness()
-            .declare_token(format!("{key}/alive/{name}"))
+            .declare_token(alive_key.clone())
             .wait()
-            .map_err(zerr("zenoh liveliness token"))?;
+            .map_err(|cause| OpenError::LivelinessToken {
+                key: alive_key,
+                cause,
+            })?;
         let sh = shared.clone();
         let prefix = format!("{key}/alive/");
+        let watch_key = format!("{key}/alive/*");
         let watch = session
             .liveliness()
-            .declare_subscriber(format!("{key}/alive/*"))
+            .declare_subscriber(watch_key.clone())
             // With the tokens that exist already: only a token this session has learnt of
             // is reported gone when the link to it breaks (the launcher's, for an agent on
             // another host whose launcher is killed).
             .history(true)
             .callback(move |s| {
                 if s.kind() == SampleKind::Delete {
-                    let who = s
-                        .key_expr()
-                        .as_str()
-                        .trim_start_matches(&prefix)
-                        .to_string();
+                    let who = s.key_expr().as_str().trim_start_matches(&prefix).parse();
                     let (m, cv) = &*sh;
                     let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
-                    inbox.departed.push(who);
+                    // A token that names no process of a run is no one to report; it still
+                    // wakes the endpoint, as every departure does.
+                    if let Ok(who) = who {
+                        inbox.departed.push(who);
+                    }
                     inbox.woken = true;
                     cv.notify_all();
                 }
             })
             .wait()
-            .map_err(zerr("zenoh liveliness subscriber"))?;
+            .map_err(|cause| OpenError::LivelinessSubscriber {
+                key: watch_key,
+                cause,
+            })?;
         Ok(Self {
             session,
             key,
-            name: name.to_string(),
+            name,
             publisher,
             // A process that takes the name of one before it (a second `launcher remove`)
             // continues above its sequence numbers, not within them.
@@ -231,30 +205,34 @@ impl ZenohLink {
     }
 
     /// Hear `peer`: subscribe to its messages, then fetch the ones it sent before.
-    pub fn connect(&mut self, peer: &str) -> Result<(), IpcError> {
-        if self.subscribers.contains_key(peer) {
+    pub(super) fn connect(&mut self, peer: ProcessName) -> Result<(), ConnectError> {
+        if self.subscribers.contains_key(&peer) {
             return Ok(());
         }
         let sh = self.shared.clone();
-        let who = peer.to_string();
+        let data_key = format!("{}/data/{peer}", self.key);
         let sub = self
             .session
-            .declare_subscriber(format!("{}/data/{peer}", self.key))
+            .declare_subscriber(data_key.clone())
             .callback(move |s| match seq_of(s.attachment()) {
-                Some(seq) => push(&sh, &who, seq, s.payload().to_bytes().into_owned()),
-                None => tracing::warn!(peer = %who, "zenoh sample without a sequence number"),
+                Some(seq) => push(&sh, peer, seq, s.payload().to_bytes().into_owned()),
+                None => tracing::warn!(peer = %peer, "zenoh sample without a sequence number"),
             })
             .wait()
-            .map_err(zerr("zenoh subscriber"))?;
-        self.subscribers.insert(peer.to_string(), sub);
+            .map_err(|cause| ConnectError::ZenohSubscriber {
+                peer,
+                key: data_key,
+                cause,
+            })?;
+        self.subscribers.insert(peer, sub);
         let sh = self.shared.clone();
-        let who = peer.to_string();
+        let history_key = format!("{}/history/{peer}", self.key);
         self.session
-            .get(format!("{}/history/{peer}", self.key))
+            .get(history_key.clone())
             .callback(move |reply| {
                 if let Ok(s) = reply.result() {
                     if let Some(seq) = seq_of(s.attachment()) {
-                        push(&sh, &who, seq, s.payload().to_bytes().into_owned());
+                        push(&sh, peer, seq, s.payload().to_bytes().into_owned());
                     }
                 }
             })
@@ -262,13 +240,17 @@ impl ZenohLink {
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(Duration::from_secs(2))
             .wait()
-            .map_err(zerr("zenoh history query"))?;
+            .map_err(|cause| ConnectError::HistoryQuery {
+                peer,
+                key: history_key,
+                cause,
+            })?;
         Ok(())
     }
 
     /// Publish `bytes`. Its receivers need no wake: their subscriber's callback wakes
     /// them.
-    pub fn send(&mut self, bytes: Vec<u8>) -> Result<(), IpcError> {
+    pub(super) fn send(&mut self, bytes: Vec<u8>) -> Result<(), SendError> {
         self.seq += 1;
         let bytes = zenoh::bytes::ZBytes::from(bytes);
         {
@@ -285,23 +267,26 @@ impl ZenohLink {
             // a step's deadline.
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
-            .map_err(zerr("zenoh put"))
+            .map_err(|cause| SendError::Put {
+                key: self.publisher.clone(),
+                cause,
+            })
     }
 
     /// Stop hearing `peer`.
-    pub fn disconnect(&mut self, peer: &str) {
-        if let Some(s) = self.subscribers.remove(peer) {
+    pub(super) fn disconnect(&mut self, peer: ProcessName) {
+        if let Some(s) = self.subscribers.remove(&peer) {
             let _ = s.undeclare().wait();
         }
     }
 
     /// Whether `peer` is heard.
-    pub fn is_connected(&self, peer: &str) -> bool {
-        self.subscribers.contains_key(peer)
+    pub(super) fn is_connected(&self, peer: ProcessName) -> bool {
+        self.subscribers.contains_key(&peer)
     }
 
     /// Hand everything received so far to `take`, in arrival order.
-    pub fn drain(&mut self, take: &mut dyn FnMut(&str, &[u8])) {
+    pub(super) fn drain(&mut self, take: &mut dyn FnMut(ProcessName, &[u8])) {
         let items = {
             let (m, _) = &*self.shared;
             std::mem::take(&mut m.lock().unwrap_or_else(|e| e.into_inner()).items)
@@ -309,13 +294,13 @@ impl ZenohLink {
         for (peer, _, bytes) in items {
             // A message of a peer no longer heard (it was in flight) is not delivered.
             if self.subscribers.contains_key(&peer) {
-                take(&peer, &bytes);
+                take(peer, &bytes);
             }
         }
     }
 
     /// Endpoints whose liveliness token vanished since the last call (this one's never).
-    pub fn departed(&mut self) -> Vec<String> {
+    pub(super) fn departed(&mut self) -> Vec<ProcessName> {
         let (m, _) = &*self.shared;
         let mut inbox = m.lock().unwrap_or_else(|e| e.into_inner());
         let mut out = std::mem::take(&mut inbox.departed);
@@ -324,7 +309,7 @@ impl ZenohLink {
     }
 
     /// Block until woken (a message, a wake, a departure) or `timeout` passes.
-    pub fn wait(&self, timeout: Duration) -> bool {
+    pub(super) fn wait(&self, timeout: Duration) -> bool {
         let (m, cv) = &*self.shared;
         let inbox = m.lock().unwrap_or_else(|e| e.into_inner());
         let (mut inbox, _) = cv
@@ -345,13 +330,14 @@ impl Drop for ZenohLink {
 
 /// The session configuration, made in code (no file): only the given endpoints, no
 /// scouting, so a run never reaches beyond the hosts it names.
-fn config(spec: &ZenohSpec) -> Result<zenoh::Config, IpcError> {
+fn config(spec: &ZenohSpec) -> Result<zenoh::Config, ZenohConfigError> {
     let mut c = zenoh::Config::default();
     let json = |v: &[String]| serde_json::to_string(v).expect("strings serialize");
     let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-        c.insert_json5(k, v).map_err(|e| IpcError {
-            what: "zenoh configuration",
-            detail: format!("{k} = {v}: {e}"),
+        c.insert_json5(k, v).map_err(|cause| ZenohConfigError {
+            key: k.to_string(),
+            value: v.to_string(),
+            cause,
         })
     };
     match spec {
