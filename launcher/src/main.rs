@@ -1,5 +1,6 @@
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 use dyncoop_launcher::{run_in_process, run_processes, RunOptions};
+use dyncoop_protocol::scenario::QpBackendKind;
 use dyncoop_protocol::Scenario;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -31,16 +32,16 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
         /// QP backend, overriding the scenario's `mpc.qp_backend`.
-        #[arg(long, value_parser = ["clarabel", "active-set"])]
-        qp_backend: Option<String>,
+        #[arg(long, value_enum)]
+        qp_backend: Option<QpBackendArg>,
         /// Record every message sent and received to traffic.mcap in the run folder
         /// (process runs; opens in Foxglove).
         #[arg(long, conflicts_with = "in_process")]
         record: bool,
         /// What carries the messages between processes: shared memory (one host) or Zenoh
         /// (TCP; agents may run on other hosts).
-        #[arg(long, default_value = "shm", value_parser = ["shm", "zenoh"], conflicts_with = "in_process")]
-        transport: String,
+        #[arg(long, value_enum, default_value_t = Transport::Shm, conflicts_with = "in_process")]
+        transport: Transport,
         /// With Zenoh: the launcher's router listens here (default: a free port on
         /// 127.0.0.1; `tcp/0.0.0.0:7447` to let other hosts in).
         #[arg(long, value_name = "ENDPOINT")]
@@ -87,8 +88,8 @@ enum Command {
         #[arg(long, default_value_t = 5)]
         steps: u32,
         /// Only this QP backend (default: both, side by side).
-        #[arg(long, value_parser = ["clarabel", "active-set"])]
-        qp_backend: Option<String>,
+        #[arg(long, value_enum)]
+        qp_backend: Option<QpBackendArg>,
     },
     /// Per-step time of chains of 8 to 64 agents as processes (the scale benchmark).
     Scale {
@@ -132,6 +133,33 @@ enum Command {
     },
 }
 
+/// `--transport`: what carries a process run's messages.
+// No doc comments on the variants: clap would turn them into a longer `--help`.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Transport {
+    Shm,
+    Zenoh,
+}
+
+/// `--qp-backend`: the scenario's [`QpBackendKind`] as the command line spells it. A
+/// wrapper rather than a `ValueEnum` derive on `QpBackendKind`, which would give the
+/// protocol crate a clap dependency for one enum; its variants are in the order of the
+/// help's `[possible values: clarabel, active-set]`.
+#[derive(Clone, Copy, ValueEnum)]
+enum QpBackendArg {
+    Clarabel,
+    ActiveSet,
+}
+
+impl From<QpBackendArg> for QpBackendKind {
+    fn from(a: QpBackendArg) -> Self {
+        match a {
+            QpBackendArg::Clarabel => QpBackendKind::Clarabel,
+            QpBackendArg::ActiveSet => QpBackendKind::ActiveSet,
+        }
+    }
+}
+
 fn main() {
     dyncoop_protocol::transport::configure_zenoh_runtime();
     if let Err(e) = run() {
@@ -161,8 +189,8 @@ fn run() -> anyhow::Result<()> {
             remote_agents,
             live,
         } => {
-            let s = load_with_backend(&scenario, qp_backend.as_deref())?;
-            let zenoh = transport == "zenoh";
+            let s = load_with_backend(&scenario, qp_backend.map(Into::into))?;
+            let zenoh = transport == Transport::Zenoh;
             if !zenoh && (zenoh_listen.is_some() || !remote_agents.is_empty()) {
                 anyhow::bail!("--zenoh-listen and --remote-agents need --transport zenoh");
             }
@@ -203,8 +231,7 @@ fn run() -> anyhow::Result<()> {
             steps,
             qp_backend,
         } => {
-            use dyncoop_protocol::scenario::QpBackendKind;
-            let s = load_with_backend(&scenario, qp_backend.as_deref())?;
+            let s = load_with_backend(&scenario, qp_backend.map(Into::into))?;
             let backends = match qp_backend {
                 Some(_) => vec![s.mpc.qp_backend],
                 None => vec![QpBackendKind::ActiveSet, QpBackendKind::Clarabel],
@@ -270,16 +297,15 @@ fn terminal_design(_out: &std::path::Path) -> anyhow::Result<()> {
     )
 }
 
-/// Load a scenario and apply `--qp-backend` (clap has already restricted it to the known
-/// names).
-fn load_with_backend(path: &std::path::Path, backend: Option<&str>) -> anyhow::Result<Scenario> {
-    use dyncoop_protocol::scenario::QpBackendKind;
+/// Load a scenario and apply `--qp-backend`.
+fn load_with_backend(
+    path: &std::path::Path,
+    backend: Option<QpBackendKind>,
+) -> anyhow::Result<Scenario> {
     let mut s = Scenario::load(path)?;
     dyncoop_agent::kinds::check(&s).map_err(|e| anyhow::anyhow!(e))?;
-    match backend {
-        Some("active-set") => s.mpc.qp_backend = QpBackendKind::ActiveSet,
-        Some("clarabel") => s.mpc.qp_backend = QpBackendKind::Clarabel,
-        _ => {}
+    if let Some(b) = backend {
+        s.mpc.qp_backend = b;
     }
     Ok(s)
 }
