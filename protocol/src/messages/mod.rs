@@ -190,8 +190,8 @@ impl Message {
 mod tests {
     use super::*;
 
-    /// The names are what `format!("{kind:?}").to_lowercase()` gave before [`Kind::name`]
-    /// existed: recordings and the live view's channels depend on them.
+    /// The names of the recordings' and the live view's channels (`/proposal`, …), in
+    /// the live view's channel order: recordings made before depend on them.
     #[test]
     fn kind_names_are_the_recorded_channel_names_works() {
         let names: Vec<&str> = Kind::ALL.iter().map(|k| k.name()).collect();
